@@ -1,0 +1,43 @@
+"""Exception hierarchy of the host: every error the project raises derives from MflcError."""
+
+from __future__ import annotations
+
+
+class MflcError(Exception):
+    """Root of every error raised by mflc and hil_sim."""
+
+
+class ProtocolError(MflcError):
+    """A frame or message could not be decoded or encoded."""
+
+
+class DecodeError(ProtocolError):
+    """Bytes that are not a valid frame or message (bad CRC, bad length, unknown id, bad COBS)."""
+
+    def __init__(self, message: str, code: str = "malformed") -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class EncodeError(ProtocolError):
+    """A message whose fields do not fit the schema (out of range, too long)."""
+
+
+class VersionMismatchError(ProtocolError):
+    """The peer speaks another protocol version or schema."""
+
+
+class LinkError(MflcError):
+    """A link could not be opened or broke."""
+
+
+class LinkTimeoutError(LinkError):
+    """The peer did not answer in time."""
+
+
+class TableError(MflcError):
+    """A table is malformed or does not match the firmware's expectations."""
+
+
+class ConfigError(MflcError):
+    """An experiment or configuration file is invalid."""
