@@ -1,0 +1,169 @@
+# firmware/CMakeLists.txt - builds the firmware for one port, plus the core and its host tests.
+#
+#   native: cmake -S firmware -B build/native -DMFLC_PORT=posix && cmake --build build/native
+#   board:  cmake -S firmware -B build/stm32 -DCMAKE_TOOLCHAIN_FILE=firmware/cmake/arm-none-eabi.cmake \
+#                 -DMFLC_PORT=stm32f405 && cmake --build build/stm32
+#
+# Targets: mflc_fw (the application: firmware/app/*.c, or the port self-test until app.c exists) and
+# mflc_selftest (always the port self-test, firmware/app/selftest.c, used by tests/python/test_ports.py).
+# On stm32f405 both are .elf files with a .bin and a .map beside them.
+cmake_minimum_required(VERSION 3.25)
+
+# CMake resolves a relative toolchain path against the build and source trees only; accept the
+# repository-root-relative spelling (firmware/cmake/arm-none-eabi.cmake) used throughout the docs.
+if(DEFINED CMAKE_TOOLCHAIN_FILE AND NOT IS_ABSOLUTE "${CMAKE_TOOLCHAIN_FILE}")
+  foreach(_base "${CMAKE_CURRENT_SOURCE_DIR}/.." "$ENV{PWD}")
+    if(NOT EXISTS "${CMAKE_BINARY_DIR}/${CMAKE_TOOLCHAIN_FILE}"
+       AND NOT EXISTS "${CMAKE_CURRENT_SOURCE_DIR}/${CMAKE_TOOLCHAIN_FILE}"
+       AND EXISTS "${_base}/${CMAKE_TOOLCHAIN_FILE}")
+      get_filename_component(_tc "${_base}/${CMAKE_TOOLCHAIN_FILE}" ABSOLUTE)
+      set(CMAKE_TOOLCHAIN_FILE "${_tc}" CACHE FILEPATH "toolchain file" FORCE)
+      break()
+    endif()
+  endforeach()
+endif()
+
+project(mflc_firmware LANGUAGES C)
+
+if(NOT DEFINED MFLC_PORT)
+  if(CMAKE_CROSSCOMPILING)
+    set(MFLC_PORT stm32f405)
+  else()
+    set(MFLC_PORT posix)
+  endif()
+endif()
+set(MFLC_PORT "${MFLC_PORT}" CACHE STRING "port to build: posix or stm32f405" FORCE)
+set_property(CACHE MFLC_PORT PROPERTY STRINGS posix stm32f405)
+if(NOT MFLC_PORT MATCHES "^(posix|stm32f405)$")
+  message(FATAL_ERROR "unknown MFLC_PORT '${MFLC_PORT}': use posix or stm32f405 (see firmware/port/README.md)")
+endif()
+if(MFLC_PORT STREQUAL "stm32f405" AND NOT CMAKE_C_COMPILER_ID STREQUAL "GNU")
+  message(FATAL_ERROR "MFLC_PORT=stm32f405 needs -DCMAKE_TOOLCHAIN_FILE=firmware/cmake/arm-none-eabi.cmake")
+endif()
+if(MFLC_PORT STREQUAL "posix" AND CMAKE_CROSSCOMPILING)
+  message(FATAL_ERROR "MFLC_PORT=posix is a host build: drop the cross toolchain file")
+endif()
+
+if(MFLC_PORT STREQUAL "posix")
+  set(_tests_default ON)
+else()
+  set(_tests_default OFF)
+endif()
+option(MFLC_BUILD_TESTS "build the host C unit tests (tests/c), posix port only" ${_tests_default})
+option(MFLC_SANITIZE "build with AddressSanitizer + UndefinedBehaviorSanitizer (posix port)" OFF)
+option(MFLC_FORBID_FLOAT "fail the stm32f405 link if the image calls soft-float helpers" OFF)
+set(MFLC_UART_BAUD 115200 CACHE STRING "USART1 baud rate of the stm32f405 port (ignored by QEMU)")
+
+set(CMAKE_C_STANDARD 11)
+set(CMAKE_C_STANDARD_REQUIRED ON)
+set(CMAKE_C_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+
+# Same warnings for every target below (core, app, port, tests).
+add_compile_options(-Wall -Wextra -Werror)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  # no NDEBUG: host tests keep their asserts
+  add_compile_options(-O2 -g)
+endif()
+
+set(MFLC_FW_DIR ${CMAKE_CURRENT_SOURCE_DIR})
+set(MFLC_REPO_DIR ${CMAKE_CURRENT_SOURCE_DIR}/..)
+
+if(MFLC_PORT STREQUAL "posix")
+  add_compile_definitions(MFLC_PORT_POSIX=1)
+  if(MFLC_SANITIZE)
+    add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=all)
+    add_link_options(-fsanitize=address,undefined)
+  endif()
+else()
+  if(MFLC_SANITIZE)
+    message(FATAL_ERROR "MFLC_SANITIZE needs the posix port")
+  endif()
+  add_compile_definitions(MFLC_PORT_STM32F405=1)
+  add_compile_options(-ffunction-sections -fdata-sections -fno-common)
+endif()
+
+# port.h and port_attr.h are visible to everything (the core uses MFLC_CCM from port_attr.h).
+include_directories(${MFLC_FW_DIR}/port)
+
+# ---- core (written separately; optional until it exists) ----
+if(EXISTS ${MFLC_FW_DIR}/core/CMakeLists.txt)
+  add_subdirectory(core)
+  set(MFLC_HAVE_CORE ON)
+else()
+  message(STATUS "mflc: firmware/core/CMakeLists.txt not found, building without mflc_core")
+  set(MFLC_HAVE_CORE OFF)
+endif()
+
+# ---- the application ----
+if(NOT DEFINED MFLC_APP_SOURCES)
+  file(GLOB _app_sources CONFIGURE_DEPENDS ${MFLC_FW_DIR}/app/*.c)
+  list(FILTER _app_sources EXCLUDE REGEX "/selftest\\.c$")
+  if(EXISTS ${MFLC_FW_DIR}/app/app.c AND _app_sources)
+    set(MFLC_APP_SOURCES ${_app_sources})
+  else()
+    set(MFLC_APP_SOURCES ${MFLC_FW_DIR}/app/selftest.c)
+  endif()
+endif()
+message(STATUS "mflc: port ${MFLC_PORT}, app sources: ${MFLC_APP_SOURCES}")
+
+# ---- the port: an object library, so the vector table is never dropped by the linker ----
+if(MFLC_PORT STREQUAL "posix")
+  add_library(mflc_port OBJECT port/posix/port_posix.c)
+else()
+  add_library(mflc_port OBJECT
+    port/stm32f405/startup.c
+    port/stm32f405/port_stm32f405.c
+    port/stm32f405/semihost.c
+    port/stm32f405/libc_min.c)
+  target_compile_definitions(mflc_port PRIVATE MFLC_UART_BAUD=${MFLC_UART_BAUD}u)
+  # the loops in libc_min.c must stay loops (GCC would turn them into calls to memcpy/memset)
+  set_source_files_properties(port/stm32f405/libc_min.c PROPERTIES
+    COMPILE_OPTIONS "-fno-tree-loop-distribute-patterns;-fno-strict-aliasing")
+  set(MFLC_LDSCRIPT ${MFLC_FW_DIR}/port/stm32f405/stm32f405.ld)
+endif()
+
+# mflc_add_firmware(<name> <sources...>): one firmware image = port + app sources + core.
+function(mflc_add_firmware name)
+  add_executable(${name} ${ARGN} $<TARGET_OBJECTS:mflc_port>)
+  target_include_directories(${name} PRIVATE ${MFLC_FW_DIR}/app)
+  if(MFLC_HAVE_CORE)
+    target_link_libraries(${name} PRIVATE mflc_core)
+  endif()
+  if(MFLC_PORT STREQUAL "stm32f405")
+    set_target_properties(${name} PROPERTIES SUFFIX ".elf" LINK_DEPENDS ${MFLC_LDSCRIPT})
+    # -nostdlib: no newlib at all; libc_min.c provides memcpy/memmove/memset/memcmp, libgcc the
+    # 64-bit division helpers.
+    target_link_options(${name} PRIVATE -nostdlib -T${MFLC_LDSCRIPT} -Wl,--gc-sections
+      -Wl,-Map=${CMAKE_CURRENT_BINARY_DIR}/${name}.map -Wl,--print-memory-usage -Wl,--no-warn-rwx-segments)
+    target_link_libraries(${name} PRIVATE gcc)
+    if(MFLC_FORBID_FLOAT)
+      set(_float_fatal 1)
+    else()
+      set(_float_fatal 0)
+    endif()
+    add_custom_command(TARGET ${name} POST_BUILD
+      COMMAND ${CMAKE_OBJCOPY} -O binary $<TARGET_FILE:${name}> ${CMAKE_CURRENT_BINARY_DIR}/${name}.bin
+      COMMAND ${CMAKE_SIZE} $<TARGET_FILE:${name}>
+      COMMAND ${CMAKE_COMMAND} -DNM=${CMAKE_NM} -DELF=$<TARGET_FILE:${name}> -DFATAL=${_float_fatal}
+              -P ${MFLC_FW_DIR}/cmake/check_no_float.cmake
+      BYPRODUCTS ${CMAKE_CURRENT_BINARY_DIR}/${name}.bin ${CMAKE_CURRENT_BINARY_DIR}/${name}.map
+      VERBATIM)
+  endif()
+endfunction()
+
+mflc_add_firmware(mflc_fw ${MFLC_APP_SOURCES})
+mflc_add_firmware(mflc_selftest ${MFLC_FW_DIR}/app/selftest.c)
+
+# ---- host C unit tests (tests/c at the repository root) ----
+if(MFLC_BUILD_TESTS)
+  if(NOT MFLC_PORT STREQUAL "posix")
+    message(FATAL_ERROR "MFLC_BUILD_TESTS needs the posix port")
+  endif()
+  enable_testing()
+  if(EXISTS ${MFLC_REPO_DIR}/tests/c/CMakeLists.txt)
+    add_subdirectory(${MFLC_REPO_DIR}/tests/c ${CMAKE_BINARY_DIR}/tests/c)
+  else()
+    message(STATUS "mflc: tests/c/CMakeLists.txt not found, no C unit tests")
+  endif()
+endif()

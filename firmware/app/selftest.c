@@ -1,0 +1,64 @@
+/* selftest.c - port self-test application: exercises port.h over the link (tests/python/test_ports.py).
+ *
+ * Protocol (one command byte, then its argument; replies are little-endian):
+ *   boot        -> 'R'                      (sent once after port_init(): the link is up)
+ *   'T'         -> uint32 tick count         (periods counted through port_tick_due())
+ *   'M'         -> uint32 port_millis()
+ *   'B'         -> uint8  port_board()
+ *   'E' b       -> b                         (echo)
+ *   'Q' code    -> port_exit(code)
+ *   other       -> '?'
+ */
+#include <stdint.h>
+
+#include "port.h"
+
+void app_run(void);
+
+static void put_u32(uint32_t v)
+{
+    uint8_t b[4] = {(uint8_t)v, (uint8_t)(v >> 8), (uint8_t)(v >> 16), (uint8_t)(v >> 24)};
+    port_link_write(b, sizeof b);
+}
+
+void app_run(void)
+{
+    uint32_t ticks = 0;
+    uint8_t pending = 0; /* command waiting for its argument byte, 0 if none */
+    const uint8_t ready = 'R';
+    port_link_write(&ready, 1);
+
+    for (;;) {
+        while (port_tick_due())
+            ticks++;
+        uint8_t buf[64];
+        size_t n = port_link_read(buf, sizeof buf);
+        if (n == 0) {
+            port_idle();
+            continue;
+        }
+        for (size_t i = 0; i < n; i++) {
+            uint8_t c = buf[i];
+            if (pending == 'E') {
+                port_link_write(&c, 1);
+                pending = 0;
+            } else if (pending == 'Q') {
+                port_exit(c);
+            } else if (c == 'E' || c == 'Q') {
+                pending = c;
+            } else if (c == 'T') {
+                while (port_tick_due())
+                    ticks++;
+                put_u32(ticks);
+            } else if (c == 'M') {
+                put_u32(port_millis());
+            } else if (c == 'B') {
+                uint8_t b = port_board();
+                port_link_write(&b, 1);
+            } else {
+                const uint8_t q = '?';
+                port_link_write(&q, 1);
+            }
+        }
+    }
+}

@@ -1,0 +1,364 @@
+"""Start the firmware as a process and talk to its link: the native build or the QEMU STM32F405 image.
+
+Both classes are context managers with the same byte-stream interface::
+
+    with NativeFirmware() as fw:             # build/native/mflc_fw over a pipe
+        fw.write(b"E\\x41")
+        assert fw.read(1, timeout=1.0) == b"A"
+
+    with QemuFirmware() as fw:               # build/stm32/mflc_fw.elf in qemu-system-arm -M netduinoplus2
+        ...
+        code = fw.wait(5.0)                  # status passed to port_exit() through semihosting
+
+``read(n, timeout)`` returns up to ``n`` bytes: fewer only when ``timeout`` seconds pass or the link
+reaches end of file (pyserial semantics). ``write(data)`` sends everything. ``close()`` closes the link,
+stops the process if it has not ended by itself and returns its exit status.
+
+Binaries default to ``<repo>/build/native`` and ``<repo>/build/stm32`` (environment ``MFLC_BUILD_NATIVE``
+and ``MFLC_BUILD_STM32`` override the directories). ``MFLC_PIN_CPU=<n>`` pins the firmware process to
+CPU ``n`` with ``taskset`` (``pin_self(n)`` does the same for the calling process: on small VMs a
+lockstep exchange is several times faster with both ends on one core).
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import shutil
+import signal
+import socket
+import subprocess
+import tempfile
+import termios
+import threading
+import time
+import tty
+from pathlib import Path
+
+__all__ = [
+    "FirmwareProcess",
+    "FirmwareError",
+    "NativeFirmware",
+    "QemuFirmware",
+    "REPO_ROOT",
+    "native_build_dir",
+    "pin_self",
+    "stm32_build_dir",
+]
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+DEFAULT_ICOUNT = "shift=0,sleep=off"
+
+
+class FirmwareError(RuntimeError):
+    """The firmware process could not be started or its link could not be opened."""
+
+
+def native_build_dir() -> Path:
+    """Directory of the native (posix port) build: $MFLC_BUILD_NATIVE or build/native."""
+    return _resolve(os.environ.get("MFLC_BUILD_NATIVE", "build/native"))
+
+
+def stm32_build_dir() -> Path:
+    """Directory of the STM32F405 build: $MFLC_BUILD_STM32 or build/stm32."""
+    return _resolve(os.environ.get("MFLC_BUILD_STM32", "build/stm32"))
+
+
+def _resolve(p: str) -> Path:
+    path = Path(p)
+    return path if path.is_absolute() else REPO_ROOT / path
+
+
+def _pin_from_env(pin_cpu: int | None) -> int | None:
+    if pin_cpu is not None:
+        return pin_cpu
+    v = os.environ.get("MFLC_PIN_CPU", "").strip()
+    return int(v) if v else None
+
+
+def pin_self(cpu: int | None = None) -> int | None:
+    """Pin the calling process to ``cpu`` (default $MFLC_PIN_CPU); returns the CPU or None if unpinned."""
+    cpu = _pin_from_env(cpu)
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
+    return cpu
+
+
+def _taskset_prefix(cpu: int | None) -> list[str]:
+    if cpu is None:
+        return []
+    exe = shutil.which("taskset")
+    if exe is None:
+        raise FirmwareError("MFLC_PIN_CPU is set but taskset (util-linux) is not installed")
+    return [exe, "-c", str(cpu)]
+
+
+class FirmwareProcess:
+    """Common part: a child process plus a byte link read and written through file descriptors."""
+
+    def __init__(self) -> None:
+        self.proc: subprocess.Popen | None = None
+        self._rfd = -1
+        self._wfd = -1
+        self._keep: list = []  # objects owning the fds (sockets, files)
+        self._stderr_lines: list[str] = []
+        self._stderr_cond = threading.Condition()
+        self._stderr_thread: threading.Thread | None = None
+        self._tmpdir: tempfile.TemporaryDirectory | None = None
+        self._eof = False
+
+    # ---- process ----
+    @property
+    def pid(self) -> int:
+        """Process id of the firmware (of qemu-system-arm for QemuFirmware)."""
+        assert self.proc is not None
+        return self.proc.pid
+
+    @property
+    def returncode(self) -> int | None:
+        """Exit status once the process has ended, else None."""
+        return None if self.proc is None else self.proc.poll()
+
+    def wait(self, timeout: float | None = None) -> int:
+        """Wait for the process to end by itself; returns its exit status (raises TimeoutExpired)."""
+        assert self.proc is not None
+        return self.proc.wait(timeout)
+
+    @property
+    def stderr_text(self) -> str:
+        """Everything the process wrote to stderr so far (QEMU semihosting text lands here too)."""
+        with self._stderr_cond:
+            return "".join(self._stderr_lines)
+
+    def _start(self, argv: list[str], **popen_kw) -> None:
+        self.proc = subprocess.Popen(argv, stderr=subprocess.PIPE, **popen_kw)
+        self._stderr_thread = threading.Thread(target=self._drain_stderr, daemon=True)
+        self._stderr_thread.start()
+
+    def _drain_stderr(self) -> None:
+        assert self.proc is not None and self.proc.stderr is not None
+        for raw in iter(self.proc.stderr.readline, b""):
+            with self._stderr_cond:
+                self._stderr_lines.append(raw.decode(errors="replace"))
+                self._stderr_cond.notify_all()
+        with self._stderr_cond:
+            self._stderr_cond.notify_all()
+
+    def _wait_stderr_line(self, prefix: str, timeout: float) -> str:
+        """Wait for a stderr line starting with prefix; returns the rest of the line."""
+        deadline = time.monotonic() + timeout
+        with self._stderr_cond:
+            while True:
+                for line in self._stderr_lines:
+                    if line.startswith(prefix):
+                        return line[len(prefix):].strip()
+                left = deadline - time.monotonic()
+                if left <= 0 or (self.proc is not None and self.proc.poll() is not None
+                                 and not self._stderr_thread.is_alive()):
+                    raise FirmwareError(f"no '{prefix.strip()}' line from the firmware; stderr: "
+                                        f"{''.join(self._stderr_lines)!r}")
+                self._stderr_cond.wait(min(left, 0.05))
+
+    # ---- link ----
+    def fileno(self) -> int:
+        """File descriptor to read the link from (for select/selectors)."""
+        return self._rfd
+
+    def read(self, n: int, timeout: float | None = 1.0) -> bytes:
+        """Read up to n bytes; returns early only on timeout (seconds, None = forever) or end of file."""
+        out = bytearray()
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while len(out) < n and not self._eof:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            r, _, _ = select.select([self._rfd], [], [], left)
+            if not r:
+                break
+            try:
+                chunk = os.read(self._rfd, n - len(out))
+            except OSError:  # EIO from a pty whose other side closed
+                chunk = b""
+            if not chunk:
+                self._eof = True
+                break
+            out += chunk
+        return bytes(out)
+
+    def write(self, data: bytes) -> None:
+        """Send all of data on the link."""
+        view = memoryview(data)
+        while view:
+            n = os.write(self._wfd, view)
+            view = view[n:]
+
+    def _close_link(self) -> None:
+        if self._keep:  # the fds belong to these objects
+            for k in self._keep:
+                try:
+                    k.close()
+                except OSError:
+                    pass
+        else:
+            for fd in {self._rfd, self._wfd} - {-1}:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._keep = []
+        self._rfd = self._wfd = -1
+
+    def close(self, timeout: float = 2.0) -> int | None:
+        """Close the link, give the process `timeout` s to exit, then terminate it; returns its status."""
+        if self.proc is None:
+            return None
+        self._close_link()
+        try:
+            code = self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                code = self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                code = self.proc.wait()
+        if self._stderr_thread is not None:
+            self._stderr_thread.join(1.0)
+        if self.proc.stderr is not None:
+            self.proc.stderr.close()
+        if self._tmpdir is not None:
+            self._tmpdir.cleanup()
+            self._tmpdir = None
+        return code
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # last resort: never leave a child behind
+        p = getattr(self, "proc", None)
+        if p is not None and p.poll() is None:
+            p.kill()
+
+
+class NativeFirmware(FirmwareProcess):
+    """The native firmware process (posix port) with its link on a pipe, socketpair, unix socket, pty or TCP.
+
+    link: "pipe" (stdin/stdout, default), "socketpair" (--link fd:N,N), "unix" (the helper listens, the
+    firmware connects), "pty" (the firmware creates it; the helper opens the slave in raw mode) or
+    "tcp" (the firmware listens on an ephemeral loopback port, the helper connects with TCP_NODELAY).
+    """
+
+    LINKS = ("pipe", "socketpair", "unix", "pty", "tcp")
+
+    def __init__(self, binary: str | os.PathLike | None = None, link: str = "pipe", args: tuple[str, ...] = (),
+                 pin_cpu: int | None = None, start_timeout: float = 5.0, env: dict | None = None) -> None:
+        super().__init__()
+        if link not in self.LINKS:
+            raise ValueError(f"link must be one of {self.LINKS}, not {link!r}")
+        self.binary = Path(binary) if binary is not None else native_build_dir() / "mflc_fw"
+        if not self.binary.exists():
+            raise FirmwareError(f"native firmware not built: {self.binary}")
+        self.link = link
+        pre = _taskset_prefix(_pin_from_env(pin_cpu))
+        exe = [*pre, str(self.binary)]
+        try:
+            if link == "pipe":
+                self._start([*exe, "--link", "stdio", *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            env=env)
+                self._keep = [self.proc.stdin, self.proc.stdout]
+                self._rfd, self._wfd = self.proc.stdout.fileno(), self.proc.stdin.fileno()
+            elif link == "socketpair":
+                mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+                fd = theirs.fileno()
+                self._start([*exe, "--link", f"fd:{fd},{fd}", *args], pass_fds=(fd,), stdin=subprocess.DEVNULL,
+                            env=env)
+                theirs.close()
+                self._keep = [mine]
+                self._rfd = self._wfd = mine.fileno()
+            elif link == "unix":
+                self._tmpdir = tempfile.TemporaryDirectory(prefix="mflc-fw-")
+                path = os.path.join(self._tmpdir.name, "link.sock")
+                srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                srv.bind(path)
+                srv.listen(1)
+                srv.settimeout(start_timeout)
+                self._start([*exe, "--link", f"unix:{path}", *args], stdin=subprocess.DEVNULL, env=env)
+                try:
+                    conn, _ = srv.accept()
+                finally:
+                    srv.close()
+                conn.settimeout(None)
+                self._keep = [conn]
+                self._rfd = self._wfd = conn.fileno()
+            elif link == "pty":
+                self._start([*exe, "--link", "pty", *args], stdin=subprocess.DEVNULL, env=env)
+                self.pty_path = self._wait_stderr_line("PTY ", start_timeout)
+                fd = os.open(self.pty_path, os.O_RDWR | os.O_NOCTTY)
+                tty.setraw(fd, termios.TCSANOW)
+                self._rfd = self._wfd = fd
+            elif link == "tcp":
+                self._start([*exe, "--link", "tcp-listen:127.0.0.1:0", *args], stdin=subprocess.DEVNULL, env=env)
+                self.tcp_port = int(self._wait_stderr_line("TCP ", start_timeout))
+                conn = socket.create_connection(("127.0.0.1", self.tcp_port), timeout=start_timeout)
+                conn.settimeout(None)
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                self._keep = [conn]
+                self._rfd = self._wfd = conn.fileno()
+        except BaseException:
+            self.close(0.5)
+            raise
+
+
+class QemuFirmware(FirmwareProcess):
+    """The STM32F405 image in qemu-system-arm -M netduinoplus2, USART1 on a unix-socket chardev.
+
+    icount: the -icount option ("shift=0,sleep=off" by default: one instruction = 1 ns of virtual time,
+    deterministic, virtual time runs ahead of the wall clock while the guest sleeps); None or "" runs
+    without icount (guest time follows the host clock). Semihosting is on, so port_exit(code) ends QEMU
+    with that status. The constructor returns once QEMU has accepted the link connection; the guest
+    starts only then (wait=on), but bytes sent before it has enabled USART1 are dropped by QEMU, so wait
+    for something from the firmware (a banner or a handshake reply) before relying on the link.
+    """
+
+    def __init__(self, image: str | os.PathLike | None = None, icount: str | None = DEFAULT_ICOUNT,
+                 machine: str = "netduinoplus2", extra_args: tuple[str, ...] = (), pin_cpu: int | None = None,
+                 qemu: str | None = None, start_timeout: float = 10.0) -> None:
+        super().__init__()
+        self.image = Path(image) if image is not None else stm32_build_dir() / "mflc_fw.elf"
+        if not self.image.exists():
+            raise FirmwareError(f"STM32F405 image not built: {self.image}")
+        exe = qemu or os.environ.get("MFLC_QEMU", "qemu-system-arm")
+        if shutil.which(exe) is None:
+            raise FirmwareError(f"{exe} not found")
+        self._tmpdir = tempfile.TemporaryDirectory(prefix="mflc-qemu-")
+        self.socket_path = os.path.join(self._tmpdir.name, "uart.sock")
+        argv = [*_taskset_prefix(_pin_from_env(pin_cpu)), exe, "-M", machine, "-nographic", "-monitor", "none",
+                "-kernel", str(self.image),
+                "-chardev", f"socket,id=s0,path={self.socket_path},server=on,wait=on",
+                "-serial", "chardev:s0",
+                "-semihosting-config", "enable=on,target=native"]
+        if icount:
+            argv += ["-icount", icount]
+        argv += list(extra_args)
+        self.argv = argv
+        try:
+            self._start(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            deadline = time.monotonic() + start_timeout
+            while True:
+                try:
+                    sock.connect(self.socket_path)
+                    break
+                except (FileNotFoundError, ConnectionRefusedError):
+                    if self.proc.poll() is not None:
+                        raise FirmwareError(f"qemu exited with {self.proc.returncode}: {self.stderr_text}")
+                    if time.monotonic() > deadline:
+                        raise FirmwareError(f"qemu did not open {self.socket_path}: {self.stderr_text}")
+                    time.sleep(0.005)
+            self._keep = [sock]
+            self._rfd = self._wfd = sock.fileno()
+        except BaseException:
+            self.close(0.5)
+            raise
