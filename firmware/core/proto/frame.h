@@ -1,0 +1,53 @@
+/* frame.h - serial framing of protocol v1: COBS byte stuffing, 0x00 delimiter, CRC-16 with schema fingerprint.
+ *
+ * Frame on the wire:  COBS( id:u8 | payload | crc16:u16 LE ) 0x00
+ * crc16 is CRC-16/MCRF4XX (poly 0x1021 reflected, init 0xFFFF, no final xor) over id and payload, then over
+ * one more byte: the message's crc_extra (its schema fingerprint, mflc_msg_info()->crc_extra), so a peer built
+ * from another schema fails the CRC instead of misreading fields (protocol/PROTOCOL.md).
+ * The deframer resynchronises at every 0x00: garbage before a frame is dropped, an oversize frame is dropped
+ * whole, and a bad frame never prevents the next good one from decoding.
+ */
+#ifndef MFLC_FRAME_H
+#define MFLC_FRAME_H
+
+#include <stdbool.h>
+#include <stddef.h>
+#include <stdint.h>
+
+#include "mflc_msgs.h"
+
+/* Largest raw frame (id + payload + crc) and its COBS-encoded size including the delimiter. */
+#define MFLC_FRAME_MAX_RAW (1u + MFLC_MAX_PAYLOAD + 2u)
+#define MFLC_FRAME_MAX_ENCODED (MFLC_FRAME_MAX_RAW + (MFLC_FRAME_MAX_RAW / 254u) + 1u + 1u)
+
+/* Accumulates CRC-16/MCRF4XX over len bytes; start with crc = 0xFFFF. Check value of "123456789": 0x6F91. */
+uint16_t mflc_crc16_update(uint16_t crc, const uint8_t *data, size_t len);
+
+/* Encodes msg as one frame (with the trailing 0x00) into out[0..cap). Returns the byte count, or a negative
+ * MFLC_ERROR_* (unknown id, NOSPACE, RANGE). */
+MFLC_PROTO_WARN_UNUSED int mflc_frame_encode(const mflc_msg_t *msg, uint8_t *out, size_t cap);
+
+/* Decodes one COBS-encoded frame (without its 0x00 delimiter) in place: buf is overwritten. Returns 0 and
+ * fills *out, or -MFLC_ERROR_COBS, -MFLC_ERROR_LENGTH, -MFLC_ERROR_UNKNOWN_MSG, -MFLC_ERROR_CRC. */
+MFLC_PROTO_WARN_UNUSED int mflc_frame_decode(uint8_t *buf, size_t len, mflc_msg_t *out);
+
+/* Byte-at-a-time deframer with resynchronisation. Counters are for telemetry. */
+typedef struct {
+    uint8_t buf[MFLC_FRAME_MAX_ENCODED];
+    uint8_t scratch[MFLC_FRAME_MAX_ENCODED]; /* decode is in place: buf is kept for resynchronisation */
+    size_t len;
+    bool overflow;       /* current frame exceeded the maximum: drop until the next delimiter */
+    uint32_t frames_ok;  /* frames decoded */
+    uint32_t errors;     /* frames dropped (any reason) */
+    int last_error;      /* last negative MFLC_ERROR_* */
+    uint32_t resyncs;    /* frames recovered from behind leading garbage */
+} mflc_deframer_t;
+
+/* Empties the deframer and clears its counters. */
+void mflc_deframer_init(mflc_deframer_t *d);
+
+/* Feeds one received byte. Returns 1 when *out holds a decoded message, 0 when more bytes are needed, or a
+ * negative MFLC_ERROR_* when a frame was dropped (the deframer is already resynchronised). */
+MFLC_PROTO_WARN_UNUSED int mflc_deframer_push(mflc_deframer_t *d, uint8_t byte, mflc_msg_t *out);
+
+#endif /* MFLC_FRAME_H */

@@ -1,0 +1,172 @@
+"""Serial framing of protocol v1: COBS byte stuffing, 0x00 delimiter, CRC-16/MCRF4XX with schema fingerprint.
+
+Frame on the wire: ``COBS(id:u8 | payload | crc16:u16 LE) 0x00`` where crc16 covers id and payload and then
+one more byte, the message's ``CRC_EXTRA`` (protocol/PROTOCOL.md). Mirrors firmware/core/proto/frame.c.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Iterator
+
+from mflc.errors import DecodeError, EncodeError
+from mflc.protocol.messages import MAX_PAYLOAD, MESSAGES, Message
+
+MAX_RAW = 1 + MAX_PAYLOAD + 2
+MAX_ENCODED = MAX_RAW + MAX_RAW // 254 + 2
+
+
+def crc16(data: bytes, crc: int = 0xFFFF) -> int:
+    """CRC-16/MCRF4XX accumulate (check value of b"123456789" is 0x6F91)."""
+    for b in data:
+        tmp = (b ^ crc) & 0xFF
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    return crc
+
+
+def cobs_encode(raw: bytes) -> bytes:
+    """COBS-encodes raw (no delimiter appended)."""
+    out = bytearray([0])
+    code_at, code = 0, 1
+    for b in raw:
+        if b == 0:
+            out[code_at] = code
+            code_at, code = len(out), 1
+            out.append(0)
+        else:
+            out.append(b)
+            code += 1
+            if code == 0xFF:
+                out[code_at] = code
+                code_at, code = len(out), 1
+                out.append(0)
+    out[code_at] = code
+    return bytes(out)
+
+
+def cobs_decode(enc: bytes) -> bytes:
+    """Decodes one COBS block sequence; raises DecodeError(code="cobs") on a malformed one."""
+    out = bytearray()
+    r, n = 0, len(enc)
+    while r < n:
+        code = enc[r]
+        r += 1
+        if code == 0 or code - 1 > n - r:
+            raise DecodeError(f"COBS: bad code byte {code} at {r - 1}", "cobs")
+        out += enc[r : r + code - 1]
+        r += code - 1
+        if code != 0xFF and r < n:
+            out.append(0)
+    return bytes(out)
+
+
+RESYNC_TRIES = 16
+
+
+def resync_decode(run: bytes) -> Message | None:
+    """Recovers a frame preceded by garbage that had no delimiter: tries the suffixes of run that are valid
+    COBS chains ending exactly at its end, shortest first, at most RESYNC_TRIES (as frame.c)."""
+    n = len(run)
+    tries = 0
+    for k in range(n - 1, 0, -1):
+        j = k
+        while j < n and run[j] != 0 and j + run[j] <= n:
+            j += run[j]
+        if j != n:
+            continue
+        tries += 1
+        try:
+            return decode_frame(run[k:])
+        except DecodeError:
+            if tries >= RESYNC_TRIES:
+                return None
+    return None
+
+
+def encode_frame(msg: Message) -> bytes:
+    """The complete frame of msg, delimiter included."""
+    payload = msg.encode()
+    if len(payload) > MAX_PAYLOAD:
+        raise EncodeError(f"{msg.NAME}: payload {len(payload)} B > {MAX_PAYLOAD}")
+    raw = bytes([msg.ID]) + payload
+    crc = crc16(bytes([msg.CRC_EXTRA]), crc16(raw))
+    return cobs_encode(raw + crc.to_bytes(2, "little")) + b"\x00"
+
+
+def decode_frame(enc: bytes) -> Message:
+    """Decodes one frame given without its delimiter; raises DecodeError with code cobs|length|unknown_msg|crc."""
+    raw = cobs_decode(enc)
+    if len(raw) < 3:
+        raise DecodeError(f"frame of {len(raw)} B is shorter than id + crc", "length")
+    cls = MESSAGES.get(raw[0])
+    if cls is None:
+        raise DecodeError(f"unknown message id {raw[0]}", "unknown_msg")
+    crc = crc16(bytes([cls.CRC_EXTRA]), crc16(raw[:-2]))
+    got = int.from_bytes(raw[-2:], "little")
+    if crc != got:
+        raise DecodeError(f"{cls.NAME}: CRC 0x{got:04X} != 0x{crc:04X} (corrupt, or peer built from another schema)",
+                          "crc")
+    return cls.decode(raw[1:-2])
+
+
+class Deframer:
+    """Splits a byte stream at 0x00 delimiters and decodes frames, resynchronising after any error.
+
+    ``feed()`` yields decoded messages; dropped frames are counted in ``errors`` (by code) and the last one is
+    kept in ``last_error``. ``feed_results()`` yields the DecodeError objects too.
+    """
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self._overflow = False
+        self.frames_ok = 0
+        self.errors: Counter[str] = Counter()
+        self.last_error: DecodeError | None = None
+        self.resyncs = 0
+
+    def feed_results(self, data: bytes) -> Iterator[Message | DecodeError]:
+        """Feeds bytes; yields each decoded message or the DecodeError of each dropped frame."""
+        start = 0
+        while True:
+            z = data.find(b"\x00", start)
+            chunk = data[start:] if z < 0 else data[start:z]
+            if not self._overflow:
+                self._buf += chunk
+                if len(self._buf) > MAX_ENCODED:
+                    self._overflow = True
+                    self._buf.clear()
+            if z < 0:
+                return
+            start = z + 1
+            frame, over = bytes(self._buf), self._overflow
+            self._buf.clear()
+            self._overflow = False
+            if over:
+                err = DecodeError(f"frame longer than {MAX_ENCODED} B dropped", "oversize")
+            elif not frame:
+                continue
+            else:
+                try:
+                    msg = decode_frame(frame)
+                except DecodeError as e:
+                    err = e
+                    rec = resync_decode(frame) if len(frame) > 3 else None
+                    if rec is not None:
+                        self.resyncs += 1
+                        self.frames_ok += 1
+                        yield rec
+                        continue
+                else:
+                    self.frames_ok += 1
+                    yield msg
+                    continue
+            self.errors[err.code] += 1
+            self.last_error = err
+            yield err
+
+    def feed(self, data: bytes) -> Iterator[Message]:
+        """Feeds bytes; yields decoded messages only (errors are counted)."""
+        for r in self.feed_results(data):
+            if not isinstance(r, DecodeError):
+                yield r
