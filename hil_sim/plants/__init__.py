@@ -2,6 +2,20 @@
 
 from .cart_pendulum import CartPendulum, CartPendulumParams, hold_lean_angle, wrap_angle
 from .constraints import P2M6, P4M4, P8M8, Constraints, TipBox
+from .robot import (
+    SEED_ACTIONS,
+    FieldMap,
+    KinectTracker,
+    KinectTrackerParams,
+    MobileRobot,
+    MobileRobotParams,
+    Obstacle,
+    ObstacleInfo,
+    bearing_to,
+    distance_to,
+    goal_offset,
+    nearest_obstacle,
+)
 
 __all__ = [
     "CartPendulum",
@@ -13,4 +27,16 @@ __all__ = [
     "P8M8",
     "hold_lean_angle",
     "wrap_angle",
+    "SEED_ACTIONS",
+    "FieldMap",
+    "KinectTracker",
+    "KinectTrackerParams",
+    "MobileRobot",
+    "MobileRobotParams",
+    "Obstacle",
+    "ObstacleInfo",
+    "bearing_to",
+    "distance_to",
+    "goal_offset",
+    "nearest_obstacle",
 ]
