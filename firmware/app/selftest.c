@@ -7,6 +7,7 @@
  *   'B'         -> uint8  port_board()
  *   'E' b       -> b                         (echo)
  *   'Q' code    -> port_exit(code)
+ *   'F'         -> executes a trap instruction (tests the HardFault report and exit code 101 on the MCU)
  *   other       -> '?'
  */
 #include <stdint.h>
@@ -52,6 +53,8 @@ void app_run(void)
                 put_u32(ticks);
             } else if (c == 'M') {
                 put_u32(port_millis());
+            } else if (c == 'F') {
+                __builtin_trap();
             } else if (c == 'B') {
                 uint8_t b = port_board();
                 port_link_write(&b, 1);

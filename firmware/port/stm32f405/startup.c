@@ -108,13 +108,16 @@ __attribute__((naked)) void HardFault_Handler(void)
         "b hardfault_report\n");
 }
 
-/* frame: r0 r1 r2 r3 r12 lr pc xpsr. A semihosting BKPT without a debugger lands here as a debug
- * event escalated to HardFault: skip it, return -1 in r0 and remember that no host is present. */
+/* frame: r0 r1 r2 r3 r12 lr pc xpsr. A semihosting BKPT 0xAB without a debugger lands here (a debug
+ * event escalated to HardFault; QEMU without -semihosting does not set HFSR.DEBUGEVT, so only the
+ * instruction is checked): skip it, return -1 in r0 and remember that no host is present. A real fault
+ * is reported through semihosting; with no host that BKPT locks the core up, which halts it as well. */
 void hardfault_report(uint32_t *frame, uint32_t exc_return)
 {
     uint32_t pc = frame[6];
-    if ((SCB_HFSR & SCB_HFSR_DEBUGEVT) && *(const volatile uint16_t *)(uintptr_t)pc == 0xBEABu) {
-        SCB_HFSR = SCB_HFSR_DEBUGEVT; /* write 1 to clear */
+    if ((pc & 1u) == 0 && pc >= 0x08000000u && pc < 0x08100000u &&
+        *(const volatile uint16_t *)(uintptr_t)pc == 0xBEABu) {
+        SCB_HFSR = SCB_HFSR_DEBUGEVT; /* write 1 to clear (if set) */
         semihost_absent = 1;
         frame[0] = (uint32_t)-1;
         frame[6] = pc + 2u;

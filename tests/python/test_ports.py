@@ -1,0 +1,218 @@
+"""Port self-test: the native process and the QEMU STM32F405 image run firmware/app/selftest.c.
+
+What is checked: the link carries every byte value both ways (stdio pipe, socketpair, unix socket, pty, TCP;
+QEMU's USART1 over a unix-socket chardev), the 100 Hz timer advances at the right rate, port_exit()'s
+status reaches the caller (process exit; semihosting on QEMU), end of file on the link ends the native
+process with status 0 without spinning, and a fault on the MCU is reported with exit status 101.
+Round trips/s of a 1-byte echo are printed (a measurement, not an assertion).
+
+Builds: MFLC_BUILD_NATIVE (default build/native) and MFLC_BUILD_STM32 (default build/stm32); a missing
+build is a skip, or a failure when MFLC_REQUIRE_BUILDS=1 (CI).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import struct
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from hil_sim.firmware_proc import NativeFirmware, QemuFirmware, native_build_dir, pin_self, stm32_build_dir
+
+BOARD_POSIX = 1
+BOARD_STM32F405 = 2
+EXIT_HARDFAULT = 101
+
+
+def _need(path: Path, what: str) -> Path:
+    if path.exists():
+        return path
+    msg = f"{what} not built ({path}): cmake --build it first (see firmware/port/README.md)"
+    if os.environ.get("MFLC_REQUIRE_BUILDS") == "1":
+        pytest.fail(msg)
+    pytest.skip(msg)
+
+
+@pytest.fixture(scope="module")
+def native_bin() -> Path:
+    return _need(native_build_dir() / "mflc_selftest", "native self-test firmware")
+
+
+@pytest.fixture(scope="module")
+def qemu_image() -> Path:
+    if shutil.which(os.environ.get("MFLC_QEMU", "qemu-system-arm")) is None:
+        if os.environ.get("MFLC_REQUIRE_BUILDS") == "1":
+            pytest.fail("qemu-system-arm not installed")
+        pytest.skip("qemu-system-arm not installed")
+    return _need(stm32_build_dir() / "mflc_selftest.elf", "STM32F405 self-test image")
+
+
+def _ready(fw) -> None:
+    assert fw.read(1, timeout=10.0) == b"R", f"no boot banner; stderr: {fw.stderr_text!r}"
+
+
+def _u32(fw, cmd: bytes) -> int:
+    fw.write(cmd)
+    data = fw.read(4, timeout=5.0)
+    assert len(data) == 4, f"short reply to {cmd!r}: {data!r}"
+    return struct.unpack("<I", data)[0]
+
+
+def _check_echo_all_bytes(fw) -> None:
+    values = bytes(range(256))
+    fw.write(b"".join(b"E" + bytes([v]) for v in values))
+    assert fw.read(256, timeout=10.0) == values
+
+
+def _echo_rate(fw, seconds: float = 1.0) -> float:
+    n = 0
+    t0 = time.perf_counter()
+    end = t0 + seconds
+    while time.perf_counter() < end:
+        for _ in range(100):
+            fw.write(b"E\x5a")
+            assert fw.read(1, timeout=5.0) == b"\x5a"
+        n += 100
+    return n / (time.perf_counter() - t0)
+
+
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+# ---------------------------------------------------------------- native
+@pytest.mark.native
+@pytest.mark.parametrize("link", NativeFirmware.LINKS)
+def test_native_link_round_trips(native_bin, link):
+    with NativeFirmware(native_bin, link=link) as fw:
+        _ready(fw)
+        fw.write(b"B")
+        assert fw.read(1) == bytes([BOARD_POSIX])
+        _check_echo_all_bytes(fw)
+        fw.write(b"x")
+        assert fw.read(1) == b"?"
+        fw.write(b"Q\x07")
+        assert fw.wait(5.0) == 7
+
+
+@pytest.mark.native
+def test_native_timer_is_100hz(native_bin):
+    with NativeFirmware(native_bin) as fw:
+        _ready(fw)
+        t1, w1 = _u32(fw, b"T"), time.monotonic()
+        time.sleep(0.5)
+        t2, w2 = _u32(fw, b"T"), time.monotonic()
+        rate = (t2 - t1) / (w2 - w1)
+        assert 70 < rate < 130, f"{rate:.1f} ticks/s"
+        ms = _u32(fw, b"M")
+        assert abs(ms - 10 * t2) <= 50, (ms, t2)
+
+
+@pytest.mark.native
+def test_native_eof_exits_cleanly_without_spinning(native_bin):
+    with NativeFirmware(native_bin, link="pipe") as fw:
+        _ready(fw)
+        cpu0 = _cpu_seconds(fw.pid)
+        time.sleep(0.5)
+        assert _cpu_seconds(fw.pid) - cpu0 < 0.1, "idle firmware burns CPU"
+        fw.write(b"EA")
+        assert fw.read(1) == b"A"
+        fw._close_link()  # end of file on its stdin
+        assert fw.wait(5.0) == 0
+
+
+@pytest.mark.native
+def test_native_stdio_batch(native_bin):
+    """A plain shell pipeline: all input answered, then EOF -> status 0."""
+    out = subprocess.run([str(native_bin), "--link", "stdio"], input=b"EaEbB", capture_output=True, timeout=10)
+    assert out.returncode == 0
+    assert out.stdout == b"Rab" + bytes([BOARD_POSIX])
+
+
+@pytest.mark.native
+def test_native_bad_arguments(native_bin):
+    assert subprocess.run([str(native_bin), "--help"], capture_output=True, timeout=10).returncode == 0
+    bad = subprocess.run([str(native_bin), "--link", "carrier-pigeon"], capture_output=True, timeout=10)
+    assert bad.returncode == 2 and b"unknown link" in bad.stderr
+
+
+# ---------------------------------------------------------------- QEMU
+@pytest.mark.qemu
+def test_qemu_link_round_trips_and_exit_code(qemu_image):
+    with QemuFirmware(qemu_image) as fw:
+        _ready(fw)
+        fw.write(b"B")
+        assert fw.read(1) == bytes([BOARD_STM32F405])
+        _check_echo_all_bytes(fw)
+        fw.write(b"Q\x2a")
+        assert fw.wait(10.0) == 42
+
+
+@pytest.mark.qemu
+def test_qemu_exit_zero(qemu_image):
+    with QemuFirmware(qemu_image) as fw:
+        _ready(fw)
+        fw.write(b"Q\x00")
+        assert fw.wait(10.0) == 0
+
+
+@pytest.mark.qemu
+def test_qemu_ticks_advance_in_virtual_time(qemu_image):
+    """-icount shift=0,sleep=off: virtual time jumps ahead while the guest sleeps, ticks keep counting."""
+    with QemuFirmware(qemu_image) as fw:
+        _ready(fw)
+        t1 = _u32(fw, b"T")
+        time.sleep(0.05)
+        t2 = _u32(fw, b"T")
+        assert t2 > t1
+        ms = _u32(fw, b"M")
+        t3 = _u32(fw, b"T")
+        assert 10 * t2 <= ms + 10 and ms <= 10 * t3 + 10, (t2, ms, t3)
+
+
+@pytest.mark.qemu
+def test_qemu_systick_is_100hz_in_real_time(qemu_image):
+    """Without icount the guest clock follows the host: the SysTick reload must give 100 Hz."""
+    with QemuFirmware(qemu_image, icount=None) as fw:
+        _ready(fw)
+        t1, w1 = _u32(fw, b"T"), time.monotonic()
+        time.sleep(0.5)
+        t2, w2 = _u32(fw, b"T"), time.monotonic()
+        rate = (t2 - t1) / (w2 - w1)
+        assert 70 < rate < 130, f"{rate:.1f} ticks/s"
+
+
+@pytest.mark.qemu
+def test_qemu_hardfault_is_reported(qemu_image):
+    with QemuFirmware(qemu_image) as fw:
+        _ready(fw)
+        fw.write(b"F")
+        assert fw.wait(10.0) == EXIT_HARDFAULT
+        time.sleep(0.1)
+        assert "HardFault pc=" in fw.stderr_text
+
+
+# ---------------------------------------------------------------- measurement (prints, never fails on speed)
+@pytest.mark.native
+@pytest.mark.qemu
+def test_measure_echo_round_trips(native_bin, qemu_image, capsys):
+    cpu = pin_self()  # MFLC_PIN_CPU: firmware and this process on one core
+    rows = []
+    for link in ("pipe", "socketpair", "pty", "tcp"):
+        with NativeFirmware(native_bin, link=link) as fw:
+            _ready(fw)
+            rows.append((f"native {link}", _echo_rate(fw)))
+    for icount in ("shift=0,sleep=off", None):
+        with QemuFirmware(qemu_image, icount=icount) as fw:
+            _ready(fw)
+            rows.append((f"qemu icount={icount}", _echo_rate(fw)))
+    with capsys.disabled():
+        print(f"\n1-byte echo round trips/s (pinned to CPU {cpu}):" if cpu is not None
+              else "\n1-byte echo round trips/s (unpinned):")
+        for name, rate in rows:
+            print(f"  {name:28s} {rate:10.0f}")
