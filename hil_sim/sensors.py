@@ -20,6 +20,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from hil_sim.plants.constraints import PlantConfigError
+
 __all__ = ["SensorModel"]
 
 
@@ -28,7 +30,7 @@ def _per_channel(value: float | Sequence[float] | None, n: int, name: str) -> np
         return np.zeros(n)
     arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
     if np.any(arr < 0) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
+        raise PlantConfigError(f"{name} must be finite and >= 0, got {value!r}")
     return arr
 
 
@@ -45,13 +47,13 @@ class SensorModel:
         seed: int | None = None,
     ) -> None:
         if n_channels < 1:
-            raise ValueError("n_channels must be >= 1")
+            raise PlantConfigError("n_channels must be >= 1")
         self.n_channels: int = n_channels
         self.noise_std: np.ndarray = _per_channel(noise_std, n_channels, "noise_std")
         self.quant_step: np.ndarray = _per_channel(quant_step, n_channels, "quant_step")
         lat = np.broadcast_to(np.asarray(latency_ticks), (n_channels,)).copy()
         if lat.dtype.kind not in "iu" or np.any(lat < 0):
-            raise ValueError(f"latency_ticks must be whole ticks >= 0, got {latency_ticks!r}")
+            raise PlantConfigError(f"latency_ticks must be whole ticks >= 0, got {latency_ticks!r}")
         self.latency_ticks: np.ndarray = lat.astype(int)
         self._max_latency: int = int(self.latency_ticks.max())
         self._fifo: deque[np.ndarray] = deque(maxlen=self._max_latency + 1)
@@ -67,7 +69,7 @@ class SensorModel:
         """Feed this tick's true observation; return the measured one."""
         x = np.asarray(true_obs, dtype=float).reshape(-1)
         if x.shape != (self.n_channels,):
-            raise ValueError(f"expected {self.n_channels} channels, got shape {x.shape}")
+            raise PlantConfigError(f"expected {self.n_channels} channels, got shape {x.shape}")
         if not self._fifo:
             for _ in range(self._max_latency):
                 self._fifo.append(x.copy())

@@ -3,7 +3,7 @@
 The pole is a rigid body hinged on the cart; the cart runs on a straight rail and is pushed by a
 DC motor whose command voltage is the action. Both accelerations are solved simultaneously from
 eq. 2.7 and 2.8 at every derivative evaluation (a 2x2 linear system), integrated with classic RK4
-using ``substeps`` steps per control period, the voltage held constant over the period
+using ``substeps`` steps per control period (default 5, i.e. 2 ms), the voltage held constant over the period
 (zero-order hold, as a 100 Hz firmware writes it).
 
 Conventions: ``theta = 0`` is upright, ``theta = pi`` hanging; positive ``theta`` is the pole leaning
@@ -19,7 +19,7 @@ Motor (cart drive) model, force on the cart::
 
     force_n = motor_force_per_volt * V - motor_backemf_n_per_mps * xdot
 
-(armature inductance neglected: its time constant is far below the 1 ms substep). The rail's own
+(armature inductance neglected: its time constant, ~1 ms, is well below the 10 ms control period). The rail's own
 viscous friction is ``cart_friction_d`` (the seed's d of eq. 2.8) and acts on top of the back-EMF.
 
 Observation space (``numpy.ndarray`` shape (4,), float64, true values; noise and latency are added
@@ -54,17 +54,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
-from .constraints import Constraints, TipBox
+from .constraints import Constraints, PlantConfigError, PlantStateError, TipBox, params_from_dict
 
 __all__ = [
     "CartPendulumParams",
     "CartPendulum",
     "Constraints",
     "TipBox",
+    "PlantConfigError",
+    "PlantStateError",
     "wrap_angle",
     "hold_lean_angle",
     "LEAN_PD_KP_V_PER_RAD",
@@ -99,16 +102,21 @@ class CartPendulumParams:
     motor_backemf_n_per_mps: float = 11.2  # k_e, N s/m (calibrated to Table 3.1)
     voltage_limit_v: float = 24.0  # command saturation, V
     dt_s: float = 0.01  # control period, s
-    substeps: int = 10  # RK4 steps per control period
+    substeps: int = 5  # RK4 steps per control period (2 ms; see ASSUMPTIONS.md)
     track_limit_m: float = 1.0  # hard rail end, |x| beyond it terminates the episode
 
     def __post_init__(self) -> None:
         if self.substeps < 1:
-            raise ValueError("substeps must be >= 1")
+            raise PlantConfigError("substeps must be >= 1")
         if self.dt_s <= 0.0:
-            raise ValueError("dt_s must be > 0")
+            raise PlantConfigError("dt_s must be > 0")
         if self.voltage_limit_v <= 0.0:
-            raise ValueError("voltage_limit_v must be > 0")
+            raise PlantConfigError("voltage_limit_v must be > 0")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> CartPendulumParams:
+        """From an experiment-file table with these field names; unknown keys raise PlantConfigError."""
+        return params_from_dict(cls, d)
 
     @property
     def total_mass_kg(self) -> float:
@@ -141,12 +149,32 @@ class CartPendulum:
         seed: int | None = None,
         constraints: Constraints | None = None,
     ) -> None:
-        self.params: CartPendulumParams = params if params is not None else CartPendulumParams()
+        self.params = params if params is not None else CartPendulumParams()
         self.constraints: Constraints = constraints if constraints is not None else Constraints()
         self.np_random: np.random.Generator = np.random.default_rng(seed)
         self.state: np.ndarray = np.array([0.0, 0.0, math.pi, 0.0])
         self.time_s: float = 0.0
         self._voltage_v: float = 0.0
+
+    @property
+    def params(self) -> CartPendulumParams:
+        """The plant constants (replace the whole dataclass to change them)."""
+        return self._params
+
+    @params.setter
+    def params(self, value: CartPendulumParams) -> None:
+        self._params = value
+        mL = value.pole_mass_kg * value.pivot_to_cog_m
+        # constants of the integrator's inner loop
+        self._k: tuple[float, ...] = (
+            value.total_mass_kg,
+            value.pole_pivot_inertia_kgm2,
+            mL,
+            mL * value.gravity_mps2,
+            value.motor_force_per_volt,
+            value.velocity_damping_n_per_mps,
+            value.pole_friction_c,
+        )
 
     # ------------------------------------------------------------------ physics
     def accelerations(self, state: np.ndarray, force_n: float) -> tuple[float, float]:
@@ -169,6 +197,16 @@ class CartPendulum:
         thdd = (a11 * r2 - a12 * r1) / det
         return xdd, thdd
 
+    def _accel_voltage(self, xd: float, th: float, w: float, v: float) -> tuple[float, float]:
+        """Accelerations for a held voltage (motor back-EMF included); floats only, for the integrator."""
+        a11, a22, mL, mLg, kv, kd_tot, c = self._k
+        sn, cs = math.sin(th), math.cos(th)
+        a12 = mL * cs
+        r1 = kv * v - kd_tot * xd + mL * w * w * sn
+        r2 = mLg * sn - c * w
+        det = a11 * a22 - a12 * a12
+        return (a22 * r1 - a12 * r2) / det, (a11 * r2 - a12 * r1) / det
+
     def motor_force(self, voltage_v: float, xdot_mps: float) -> float:
         """Motor force on the cart, N, for a (saturated) voltage and cart velocity."""
         p = self.params
@@ -183,18 +221,26 @@ class CartPendulum:
         """Continuous dynamics ds/dt with the motor voltage as input (back-EMF included)."""
         return self.derivatives_force(state, self.motor_force(voltage_v, float(state[1])))
 
-    def linearised_matrices(self, *, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
-        """Central-difference Jacobians (A, B) of the force-input dynamics at upright rest.
+    def linearised_matrices(self, *, eps: float = 1e-6, input: str = "force") -> tuple[np.ndarray, np.ndarray]:
+        """Central-difference Jacobians (A, B) of the continuous dynamics at upright rest.
 
-        State order [x, xdot, theta, omega]; input u = force on the cart, N. Compare eq. 2.11.
+        State order [x, xdot, theta, omega]. ``input="force"`` (default): u = force on the cart, N,
+        compare eq. 2.11. ``input="voltage"``: u = motor voltage, V (back-EMF then appears in A);
+        use this one to design controllers for the firmware, which outputs volts.
         """
+        if input == "force":
+            f = self.derivatives_force
+        elif input == "voltage":
+            f = self.derivatives_voltage
+        else:
+            raise PlantConfigError(f"input must be 'force' or 'voltage', got {input!r}")
         s0 = np.zeros(4)
         A = np.zeros((4, 4))
         for j in range(4):
             e = np.zeros(4)
             e[j] = eps
-            A[:, j] = (self.derivatives_force(s0 + e, 0.0) - self.derivatives_force(s0 - e, 0.0)) / (2 * eps)
-        B = ((self.derivatives_force(s0, eps) - self.derivatives_force(s0, -eps)) / (2 * eps)).reshape(4, 1)
+            A[:, j] = (f(s0 + e, 0.0) - f(s0 - e, 0.0)) / (2 * eps)
+        B = ((f(s0, eps) - f(s0, -eps)) / (2 * eps)).reshape(4, 1)
         return A, B
 
     def energy(self) -> float:
@@ -230,7 +276,7 @@ class CartPendulum:
         opts = options or {}
         state = np.array(opts.get("state", [0.0, 0.0, math.pi, 0.0]), dtype=float)
         if state.shape != (4,):
-            raise ValueError("options['state'] must be [x, xdot, theta, omega]")
+            raise PlantConfigError("options['state'] must be [x, xdot, theta, omega]")
         if "random_state_std" in opts:
             state = state + self.np_random.normal(0.0, 1.0, 4) * np.asarray(opts["random_state_std"], dtype=float)
         self.state = state
@@ -245,24 +291,34 @@ class CartPendulum:
     def step(self, action: float) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply ``action`` volts (clipped) for one control period; RK4 substeps."""
         p = self.params
-        v_cmd = float(np.asarray(action, dtype=float).reshape(-1)[0])
+        v_cmd = float(action) if isinstance(action, (int, float)) else float(np.asarray(action, dtype=float).reshape(-1)[0])
         if not math.isfinite(v_cmd):
-            raise ValueError(f"non-finite action {action!r}")
+            raise PlantConfigError(f"non-finite action {action!r}")
         v = min(max(v_cmd, -p.voltage_limit_v), p.voltage_limit_v)
         self._voltage_v = v
+        x, xd, th, w = (float(q) for q in self.state)
         h = p.dt_s / p.substeps
-        s = self.state
         constraint: str | None = None
-        f = self.derivatives_voltage
+        f = self._accel_voltage
+        check = self.constraints.check
+        has_constraints = self.constraints.cart_interval_m is not None or bool(self.constraints.tip_boxes)
+        lp = p.pole_length_m
         for _ in range(p.substeps):
-            k1 = f(s, v)
-            k2 = f(s + 0.5 * h * k1, v)
-            k3 = f(s + 0.5 * h * k2, v)
-            k4 = f(s + h * k3, v)
-            s = s + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            if constraint is None:
-                tx, th = self._tip_of(s)
-                constraint = self.constraints.check(float(s[0]), tx, th)
+            # classic RK4 on (x, xd, th, w) with pure floats (4 evaluations per substep)
+            a1, b1 = f(xd, th, w, v)
+            xd2, w2 = xd + 0.5 * h * a1, w + 0.5 * h * b1
+            a2, b2 = f(xd2, th + 0.5 * h * w, w2, v)
+            xd3, w3 = xd + 0.5 * h * a2, w + 0.5 * h * b2
+            a3, b3 = f(xd3, th + 0.5 * h * w2, w3, v)
+            xd4, w4 = xd + h * a3, w + h * b3
+            a4, b4 = f(xd4, th + h * w3, w4, v)
+            x += (h / 6.0) * (xd + 2.0 * xd2 + 2.0 * xd3 + xd4)
+            th += (h / 6.0) * (w + 2.0 * w2 + 2.0 * w3 + w4)
+            xd += (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            w += (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+            if has_constraints and constraint is None:
+                constraint = check(x, x + lp * math.sin(th), lp * math.cos(th))
+        s = np.array([x, xd, th, w])
         self.state = s
         self.time_s += p.dt_s
         terminated = bool(abs(s[0]) > p.track_limit_m)
@@ -305,7 +361,7 @@ def hold_lean_angle(
     Resets ``plant`` to upright at rest at x = 0, runs ``round(seconds / dt)`` control periods with
     ``V = Kp (theta - theta_T) + Kd omega`` and sums ``|V|`` (applied, after saturation) over the
     samples, as Table 3.1's "total output" does. Distance is ``|x_end - x_start|``. The plant's
-    ``track_limit_m`` must be large enough (use ``math.inf``); hitting it raises ``RuntimeError``.
+    ``track_limit_m`` must be large enough (use ``math.inf``); hitting it raises ``PlantStateError``.
     """
     obs, _ = plant.reset(options={"state": [0.0, 0.0, 0.0, 0.0]})
     n = int(round(seconds / plant.params.dt_s))
@@ -315,7 +371,7 @@ def hold_lean_angle(
         obs, _, terminated, _, info = plant.step(v)
         v_out += abs(info["voltage_v"])
         if terminated:
-            raise RuntimeError("track limit hit during hold_lean_angle; use track_limit_m=math.inf")
+            raise PlantStateError("track limit hit during hold_lean_angle; use track_limit_m=math.inf")
     return v_out, abs(float(obs[0]))
 
 

@@ -18,6 +18,47 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+try:  # the project's error root; hil_sim stays importable on its own
+    from mflc.errors import ConfigError as _ConfigBase
+    from mflc.errors import MflcError as _ErrorBase
+except ImportError:  # pragma: no cover - only without the host package
+    _ErrorBase = Exception  # type: ignore[misc,assignment]
+    _ConfigBase = Exception  # type: ignore[misc,assignment]
+
+
+class PlantConfigError(_ConfigBase, ValueError):
+    """Invalid plant, constraint, field or sensor parameter (shared by all hil_sim plants)."""
+
+
+class PlantStateError(_ErrorBase, RuntimeError):
+    """A plant was driven into a state its helper cannot handle (e.g. the rail end during calibration)."""
+
+
+def params_from_dict(cls: type[Any], d: Mapping[str, Any]) -> Any:
+    """Build the parameter dataclass ``cls`` from an experiment-file table; unknown keys are an error.
+
+    Values are converted to the type of the field's default (int or float), so TOML integers work
+    for float fields; ``"inf"`` strings and TOML ``inf`` both give ``math.inf``.
+    """
+    from dataclasses import MISSING, fields
+
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(d) - set(known))
+    if unknown:
+        raise PlantConfigError(f"unknown {cls.__name__} keys: {', '.join(unknown)}")
+    kwargs: dict[str, Any] = {}
+    for k, v in d.items():
+        default = known[k].default
+        if default is not MISSING and isinstance(default, bool):
+            kwargs[k] = bool(v)
+        elif default is not MISSING and isinstance(default, int):
+            kwargs[k] = int(v)
+        elif default is not MISSING and isinstance(default, float):
+            kwargs[k] = float(v)
+        else:
+            kwargs[k] = v
+    return cls(**kwargs)
+
 
 @dataclass(frozen=True)
 class TipBox:
@@ -30,7 +71,7 @@ class TipBox:
 
     def __post_init__(self) -> None:
         if not (self.x_min_m < self.x_max_m and self.height_min_m < self.height_max_m):
-            raise ValueError(f"empty tip box {self}")
+            raise PlantConfigError(f"empty tip box {self}")
 
     def contains(self, x_m: float, height_m: float) -> bool:
         """True when the point (x_m, height_m) lies strictly inside the rectangle."""
@@ -54,7 +95,7 @@ class Constraints:
         if self.cart_interval_m is not None:
             lo, hi = self.cart_interval_m
             if not lo < hi:
-                raise ValueError(f"cart interval must have x_min < x_max, got {self.cart_interval_m}")
+                raise PlantConfigError(f"cart interval must have x_min < x_max, got {self.cart_interval_m}")
             object.__setattr__(self, "cart_interval_m", (float(lo), float(hi)))
         object.__setattr__(self, "tip_boxes", tuple(self.tip_boxes))
 

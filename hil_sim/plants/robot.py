@@ -54,6 +54,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from .cart_pendulum import wrap_angle
+from .constraints import PlantConfigError, PlantStateError, params_from_dict
 
 __all__ = [
     "MobileRobotParams",
@@ -95,10 +96,15 @@ class MobileRobotParams:
     position_tolerance_m: float = 1e-4  # execute() stops when the remaining travel is below this
     angle_tolerance_rad: float = 1e-4  # execute() stops when the remaining rotation is below this
 
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> MobileRobotParams:
+        """From an experiment-file table with these field names; unknown keys raise PlantConfigError."""
+        return params_from_dict(cls, d)
+
     def __post_init__(self) -> None:
         for name in ("max_speed_mps", "max_turn_rate_radps", "max_accel_mps2", "max_angular_accel_radps2", "dt_s"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be > 0")
+                raise PlantConfigError(f"{name} must be > 0")
 
 
 @dataclass(frozen=True)
@@ -111,7 +117,7 @@ class Obstacle:
 
     def __post_init__(self) -> None:
         if self.r_m <= 0:
-            raise ValueError(f"obstacle radius must be > 0, got {self.r_m}")
+            raise PlantConfigError(f"obstacle radius must be > 0, got {self.r_m}")
 
 
 @dataclass(frozen=True)
@@ -131,7 +137,7 @@ class FieldMap:
     def __post_init__(self) -> None:
         x0, x1, y0, y1 = self.bounds_m
         if not (x0 < x1 and y0 < y1):
-            raise ValueError(f"bad field bounds {self.bounds_m}")
+            raise PlantConfigError(f"bad field bounds {self.bounds_m}")
         object.__setattr__(self, "obstacles", tuple(self.obstacles))
         object.__setattr__(self, "goals", tuple((float(g[0]), float(g[1])) for g in self.goals))
 
@@ -193,7 +199,7 @@ def goal_offset(pose: Sequence[float], goal: Sequence[float], *, frame: str = "w
     if frame == "robot":
         c, s = math.cos(pose[2]), math.sin(pose[2])
         return c * dx + s * dy, -s * dx + c * dy
-    raise ValueError(f"frame must be 'world' or 'robot', got {frame!r}")
+    raise PlantConfigError(f"frame must be 'world' or 'robot', got {frame!r}")
 
 
 class ObstacleInfo(NamedTuple):
@@ -250,6 +256,15 @@ class KinectTrackerParams:
     position_std_m: float = 0.015
     heading_std_rad: float = 0.03
     dropout_probability: float = 0.0  # per measurement
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> KinectTrackerParams:
+        """From an experiment-file table with these field names; unknown keys raise PlantConfigError."""
+        return params_from_dict(cls, d)
+
+    def __post_init__(self) -> None:
+        if self.position_std_m < 0 or self.heading_std_rad < 0 or not 0.0 <= self.dropout_probability <= 1.0:
+            raise PlantConfigError(f"bad tracker parameters {self}")
 
 
 class KinectTracker:
@@ -326,7 +341,7 @@ class MobileRobot:
         else:
             pose = np.array(self.field.start_pose, dtype=float)
         if pose.shape != (3,):
-            raise ValueError("pose must be [x, y, heading]")
+            raise PlantConfigError("pose must be [x, y, heading]")
         self.pose = pose
         self.v_mps = 0.0
         self.w_radps = 0.0
@@ -342,7 +357,7 @@ class MobileRobot:
             h = self.np_random.uniform(-math.pi, math.pi)
             if nearest_obstacle((x, y, h), self.field, m).clearance_m > 0.0:
                 return np.array([x, y, h])
-        raise RuntimeError("no free start pose found")
+        raise PlantStateError("no free start pose found")
 
     # ------------------------------------------------------------------ one tick
     def _tick(self, v_cmd_mps: float, w_cmd_radps: float) -> tuple[bool, int | None, bool]:
@@ -350,7 +365,7 @@ class MobileRobot:
         p = self.params
         h = p.dt_s
         if not (math.isfinite(v_cmd_mps) and math.isfinite(w_cmd_radps)):
-            raise ValueError("non-finite velocity command")
+            raise PlantConfigError("non-finite velocity command")
         v_cmd = min(max(v_cmd_mps, -p.max_speed_mps), p.max_speed_mps)
         w_cmd = min(max(w_cmd_radps, -p.max_turn_rate_radps), p.max_turn_rate_radps)
         dv = p.max_accel_mps2 * h
@@ -416,7 +431,7 @@ class MobileRobot:
         collision or when leaving the field. Returns the Gymnasium 5-tuple for the whole action."""
         p = self.params
         if travel_m < 0:
-            raise ValueError("travel_m must be >= 0 (turn around with the rotation instead)")
+            raise PlantConfigError("travel_m must be >= 0 (turn around with the rotation instead)")
         sign = 1.0 if rotation_rad >= 0 else -1.0
         target_rot = abs(float(rotation_rad))
         ticks = 0

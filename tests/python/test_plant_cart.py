@@ -17,7 +17,7 @@ from hil_sim.plants.cart_pendulum import (
     hold_lean_angle,
     wrap_angle,
 )
-from hil_sim.plants.constraints import P4M4, Constraints, TipBox
+from hil_sim.plants.constraints import P4M4, Constraints, PlantStateError, TipBox
 from hil_sim.sensors import SensorModel
 
 
@@ -97,7 +97,7 @@ def test_table_3_1_reproduced_within_15_percent() -> None:
 
 
 def test_hold_lean_angle_needs_open_track() -> None:
-    with pytest.raises(RuntimeError):
+    with pytest.raises(PlantStateError):
         hold_lean_angle(CartPendulum(), 0.1, 5.0)
 
 
@@ -230,3 +230,16 @@ def test_constraints_from_dict() -> None:
     assert c.check(0.25, 0.0, 0.0) == "cart"
     assert c.check(0.0, -0.3, 0.3) == "tip"
     assert c.check(0.0, 0.0, 0.4) is None
+
+
+def test_voltage_linearisation_and_params_from_dict() -> None:
+    plant = CartPendulum()
+    A_f, B_f = plant.linearised_matrices()
+    A_v, B_v = plant.linearised_matrices(input="voltage")
+    p = plant.params
+    np.testing.assert_allclose(B_v, B_f * p.motor_force_per_volt, rtol=1e-6)
+    np.testing.assert_allclose(A_v[:, 1], A_f[:, 1] - B_f[:, 0] * p.motor_backemf_n_per_mps, rtol=1e-6, atol=1e-9)
+    q = CartPendulumParams.from_dict({"cart_friction_d": 3, "substeps": 4, "track_limit_m": math.inf})
+    assert q.cart_friction_d == 3.0 and isinstance(q.cart_friction_d, float) and q.substeps == 4
+    with pytest.raises(ValueError):
+        CartPendulumParams.from_dict({"cart_mas_kg": 3.0})
