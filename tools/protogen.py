@@ -134,6 +134,21 @@ def load(path: Path = SCHEMA) -> tuple[dict, dict, list[Message]]:
         ids.add(msg.id)
         msgs.append(msg)
     msgs.sort(key=lambda m: m.id)
+    params = []
+    pids: set[int] = set()
+    for prm in raw.get("param", []):
+        t = prm["type"]
+        if t not in ("i32", "u32", "q16"):
+            raise SystemExit(f"schema: param {prm['name']}: type must be i32, u32 or q16")
+        conv = (lambda v: int(round(float(v) * 65536))) if t == "q16" else int
+        lo, hi, d = conv(prm["min"]), conv(prm["max"]), conv(prm["default"])
+        if not lo <= d <= hi or prm["id"] in pids or not 0 < prm["id"] < 65536:
+            raise SystemExit(f"schema: param {prm['name']}: bad id or default outside [min, max]")
+        pids.add(prm["id"])
+        params.append({"id": int(prm["id"]), "name": prm["name"], "type": t, "min": lo, "max": hi, "default": d,
+                       "idle_only": bool(prm.get("idle_only", False)), "doc": prm.get("doc", "")})
+    params.sort(key=lambda q: q["id"])
+    proto["params"] = params
     return proto, enums, msgs
 
 
@@ -149,6 +164,8 @@ def schema_hash(proto: dict, enums: dict, msgs: list[Message]) -> int:
         lines.append(en + " " + " ".join(f"{v['name']}={v['value']}" for v in enums[en]["values"]))
     for m in msgs:
         lines.append(f"{m.id} {m.signature()}")
+    for q in proto["params"]:
+        lines.append(f"param {q['id']} {q['name']} {q['type']} {q['min']} {q['max']} {int(q['idle_only'])}")
     return zlib.crc32(("\n".join(lines) + "\n").encode()) & 0xFFFFFFFF
 
 
@@ -198,6 +215,15 @@ def gen_c_header(proto: dict, enums: dict, msgs: list[Message], shash: int) -> s
     for m in msgs:
         w(f"        mflc_{m.lname}_t {m.lname};")
     w("    } u;\n} mflc_msg_t;\n")
+    w("/* Typed parameters (schema [[param]]): ids, and the table of their types, ranges and defaults. */")
+    w("enum mflc_param_type { MFLC_PARAM_I32 = 0, MFLC_PARAM_Q16 = 1, MFLC_PARAM_U32 = 2 };")
+    for q in proto["params"]:
+        w(f"#define MFLC_PARAM_{q['name'].upper()} {q['id']}u /* {q['doc']} */")
+    w(f"#define MFLC_PARAM_COUNT {len(proto['params'])}u\n")
+    w("typedef struct {\n    uint16_t id;\n    uint8_t type;      /* enum mflc_param_type */\n    uint8_t idle_only; /* settable only in mode IDLE */\n"
+      "    int32_t min, max, def; /* raw values (Q16.16 for MFLC_PARAM_Q16) */\n    const char *name;\n} mflc_param_info_t;\n")
+    w("/* All parameters, sorted by id. */")
+    w("extern const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT];\n")
     w("/* Static facts about one message id. */")
     w("typedef struct {\n    const char *name;\n    uint8_t id;\n    uint8_t crc_extra; /* schema fingerprint mixed into the frame CRC */\n"
       "    uint8_t priority;  /* CAN priority class, 0 highest */\n    uint16_t min_len;  /* payload bytes without the variable tail */\n"
@@ -252,6 +278,12 @@ def gen_c_source(proto: dict, enums: dict, msgs: list[Message]) -> str:
     for m in msgs:
         v = m.var_field
         w(f"    {{\"{m.name}\", {m.id}u, {crc_extra(m)}u, {m.priority}u, {m.fixed_len}u, {m.max_len}u, {v.size if v else 0}u}},")
+    w("};\n")
+    tcode = {"i32": "MFLC_PARAM_I32", "q16": "MFLC_PARAM_Q16", "u32": "MFLC_PARAM_U32"}
+    w("const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT] = {")
+    for q in proto["params"]:
+        mn = f"{q['min']}" if q['min'] != -2**31 else "INT32_MIN"
+        w(f"    {{{q['id']}u, {tcode[q['type']]}, {int(q['idle_only'])}u, {mn}, {q['max']}, {q['default']}, \"{q['name']}\"}},")
     w("};\n")
     w("const mflc_msg_info_t *mflc_msg_info(uint8_t id)\n{")
     w("    switch (id) {")
@@ -487,6 +519,24 @@ def gen_python(proto: dict, enums: dict, msgs: list[Message], shash: int) -> str
                 kw.append(f"{f.name}=vals[{i}]")
                 i += 1
         w(f"        return cls({', '.join(kw)})")
+    w("\n\n@dataclass(frozen=True)")
+    w("class ParamInfo:")
+    w('    """A typed firmware parameter: raw values are Q16.16 for type \"q16\"."""\n')
+    w("    id: int\n    name: str\n    type: str\n    min: int\n    max: int\n    default: int\n    idle_only: bool\n    doc: str\n")
+    w("    def to_raw(self, value: float) -> int:")
+    w('        """SI value -> raw integer (rounded for q16); raises EncodeError outside [min, max]."""')
+    w("        raw = int(round(value * 65536)) if self.type == \"q16\" else int(value)")
+    w("        if not self.min <= raw <= self.max:")
+    w("            raise EncodeError(f\"parameter {self.name}={value} outside [{self.from_raw(self.min)}, {self.from_raw(self.max)}]\")")
+    w("        return raw\n")
+    w("    def from_raw(self, raw: int) -> float:")
+    w('        """raw integer -> SI value."""')
+    w("        return raw / 65536 if self.type == \"q16\" else raw\n")
+    w("\nPARAMS: dict[str, ParamInfo] = {")
+    for q in proto["params"]:
+        w(f"    \"{q['name']}\": ParamInfo({q['id']}, \"{q['name']}\", \"{q['type']}\", {q['min']}, {q['max']}, {q['default']}, {q['idle_only']}, {q['doc']!r}),")
+    w("}")
+    w("PARAMS_BY_ID: dict[int, ParamInfo] = {p.id: p for p in PARAMS.values()}")
     w("\n\nMESSAGES: dict[int, type[Message]] = {")
     for m in msgs:
         w(f"    {m.id}: {m.cname},")
@@ -572,6 +622,12 @@ def gen_md(proto: dict, enums: dict, msgs: list[Message], shash: int) -> str:
             en = f" (enum `{f.enum}`)" if f.enum else ""
             w(f"| {f.name} | {t} | {f.unit or ''} | {f.scale if f.scale else ''} | {f.doc}{en} |")
         w("")
+    w("## Parameters\n")
+    w("| id | name | type | min | max | default | idle only | meaning |\n|---|---|---|---|---|---|---|---|")
+    for q in proto["params"]:
+        f = (lambda v: f"{v / 65536:g}") if q["type"] == "q16" else str
+        w(f"| {q['id']} | {q['name']} | {q['type']} | {f(q['min'])} | {f(q['max'])} | {f(q['default'])} | {'yes' if q['idle_only'] else ''} | {q['doc']} |")
+    w("")
     w("## Enums\n")
     for en, e in sorted(enums.items()):
         w(f"### {en}\n\n{e.get('doc', '')}\n")

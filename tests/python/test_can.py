@@ -92,5 +92,7 @@ def test_table_frame_count_classic_and_fd(capsys: pytest.CaptureFixture[str]) ->
     assert per_full_chunk == 75
     with capsys.disabled():
         print(f"\n1485-entry int16 table: {classic} classic CAN frames, {fd} CAN FD frames")
-    # BEGIN (23 B) needs a header transfer of ceil(27/7) = 4 frames; COMMIT (7 B) fits one frame
-    assert classic == 5 * 75 + -(-(5 + 410 + 4) // 7) + -(-(M.TableBeginMsg.FIXED_LEN + 4) // 7) + 1
+    def frames(n: int) -> int:  # single frame up to 7 B, else a transfer with a 4-byte header in 7-byte segments
+        return 1 if n <= 7 else -(-(n + 4) // 7)
+
+    assert classic == 5 * frames(517) + frames(5 + 410) + frames(M.TableBeginMsg.FIXED_LEN) + frames(M.TableCommitMsg.FIXED_LEN)

@@ -16,10 +16,10 @@ static const mflc_msg_info_t k_info[] = {
     {"ACT_DRONE", 9u, 177u, 0u, 11u, 11u, 0u},
     {"ACT_ROBOT", 10u, 43u, 0u, 7u, 7u, 0u},
     {"EXPERIENCE", 11u, 226u, 3u, 18u, 42u, 2u},
-    {"TABLE_BEGIN", 12u, 29u, 6u, 23u, 23u, 0u},
+    {"TABLE_BEGIN", 12u, 0u, 6u, 31u, 31u, 0u},
     {"TABLE_CHUNK", 13u, 235u, 7u, 5u, 517u, 1u},
-    {"TABLE_COMMIT", 14u, 237u, 6u, 7u, 7u, 0u},
-    {"TABLE_STATUS", 15u, 59u, 5u, 17u, 49u, 1u},
+    {"TABLE_COMMIT", 14u, 189u, 6u, 9u, 9u, 0u},
+    {"TABLE_STATUS", 15u, 158u, 5u, 19u, 51u, 1u},
     {"TABLE_QUERY", 16u, 224u, 5u, 1u, 1u, 0u},
     {"TABLE_READ", 17u, 165u, 6u, 7u, 7u, 0u},
     {"Q_UPDATE", 18u, 27u, 3u, 9u, 9u, 0u},
@@ -28,8 +28,51 @@ static const mflc_msg_info_t k_info[] = {
     {"PARAM_VALUE", 21u, 66u, 4u, 15u, 15u, 0u},
     {"MODE", 22u, 227u, 2u, 8u, 8u, 0u},
     {"EPISODE", 23u, 147u, 2u, 9u, 9u, 0u},
-    {"TELEMETRY", 24u, 129u, 4u, 26u, 26u, 0u},
+    {"TELEMETRY", 24u, 106u, 4u, 28u, 28u, 0u},
     {"TEXT", 25u, 85u, 5u, 3u, 67u, 1u},
+};
+
+const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT] = {
+    {1u, MFLC_PARAM_U32, 1u, 0, 4, 1, "design"},
+    {2u, MFLC_PARAM_U32, 0u, 1, 100000, 50, "failsafe_ticks"},
+    {3u, MFLC_PARAM_U32, 0u, 0, 1, 1, "failsafe_mode"},
+    {4u, MFLC_PARAM_Q16, 0u, -655360, 0, -65536, "track_min"},
+    {5u, MFLC_PARAM_Q16, 0u, 0, 655360, 65536, "track_max"},
+    {6u, MFLC_PARAM_U32, 0u, 0, 100000, 100, "telemetry_ticks"},
+    {7u, MFLC_PARAM_I32, 0u, 1, 32767, 41, "roulette_floor"},
+    {8u, MFLC_PARAM_U32, 1u, 0, 15, 12, "frac_bits"},
+    {9u, MFLC_PARAM_Q16, 0u, 0, 19660800, 1572864, "v_limit"},
+    {10u, MFLC_PARAM_U32, 0u, 0, 1, 1, "experience"},
+    {20u, MFLC_PARAM_Q16, 1u, -655360, 655360, -65536, "d1_x_min"},
+    {21u, MFLC_PARAM_Q16, 1u, -655360, 655360, 65536, "d1_x_max"},
+    {22u, MFLC_PARAM_Q16, 1u, 66, 655360, 13107, "d1_x_step"},
+    {23u, MFLC_PARAM_Q16, 1u, -6553600, 6553600, -917504, "d1_w_min"},
+    {24u, MFLC_PARAM_Q16, 1u, -6553600, 6553600, 917504, "d1_w_max"},
+    {25u, MFLC_PARAM_Q16, 1u, 66, 6553600, 131072, "d1_w_step"},
+    {26u, MFLC_PARAM_Q16, 1u, -327680, 327680, -13107, "d1_dx_min"},
+    {27u, MFLC_PARAM_Q16, 1u, -327680, 327680, 13107, "d1_dx_max"},
+    {28u, MFLC_PARAM_Q16, 1u, 66, 327680, 3277, "d1_dx_step"},
+    {30u, MFLC_PARAM_Q16, 0u, -655360000, 655360000, 3932160, "d1_swing_kp"},
+    {31u, MFLC_PARAM_Q16, 0u, -655360000, 655360000, 524288, "d1_swing_kd"},
+    {32u, MFLC_PARAM_Q16, 0u, -655360000, 655360000, -9830400, "d1_pole_kp"},
+    {33u, MFLC_PARAM_Q16, 0u, -655360000, 655360000, -1310720, "d1_pole_kd"},
+    {34u, MFLC_PARAM_Q16, 0u, -655360000, 655360000, -655360, "d1_cart_kp"},
+    {35u, MFLC_PARAM_Q16, 0u, -655360000, 655360000, -786432, "d1_cart_kd"},
+    {36u, MFLC_PARAM_Q16, 0u, -655360000, 655360000, 1966080, "d1_init_kp"},
+    {37u, MFLC_PARAM_Q16, 0u, -655360000, 655360000, 655360, "d1_init_kd"},
+    {38u, MFLC_PARAM_Q16, 0u, -65536000, 65536000, 0, "d1_init_damp"},
+    {39u, MFLC_PARAM_Q16, 0u, 0, 209715, 22938, "d1_capture"},
+    {40u, MFLC_PARAM_Q16, 0u, 0, 209715, 52429, "d1_release"},
+    {41u, MFLC_PARAM_U32, 0u, 0, 1000000, 300, "d1_hold_ticks"},
+    {42u, MFLC_PARAM_U32, 0u, 0, 1000000, 0, "d1_max_renewals"},
+    {43u, MFLC_PARAM_Q16, 0u, 0, 655360, 3277, "d1_home_tol"},
+    {44u, MFLC_PARAM_Q16, 0u, 0, 655360, 3277, "d1_home_v_tol"},
+    {45u, MFLC_PARAM_Q16, 0u, 0, 6553600, 32768, "d1_home_w_tol"},
+    {46u, MFLC_PARAM_U32, 0u, 0, 2, 0, "d1_renew"},
+    {47u, MFLC_PARAM_Q16, 0u, 0, 655360, 1311, "d1_reach_tol"},
+    {48u, MFLC_PARAM_U32, 0u, 1, 100000, 50, "d1_max_ticks"},
+    {49u, MFLC_PARAM_Q16, 0u, -655360, 655360, -655360, "d1_cx_min"},
+    {50u, MFLC_PARAM_Q16, 0u, -655360, 655360, 655360, "d1_cx_max"},
 };
 
 const mflc_msg_info_t *mflc_msg_info(uint8_t id)
@@ -468,11 +511,13 @@ static int dec_experience(const uint8_t *buf, size_t len, mflc_experience_t *s)
 static int enc_table_begin(const mflc_table_begin_t *s, uint8_t *buf, size_t cap)
 {
     size_t p = 0;
-    if (cap < 23u) return -MFLC_ERROR_NOSPACE;
+    if (cap < 31u) return -MFLC_ERROR_NOSPACE;
     buf[p++] = (uint8_t)s->table_id;
-    { uint16_t v = (uint16_t)s->version;
+    { uint32_t v = (uint32_t)s->version;
       buf[p++] = (uint8_t)v;
-      buf[p++] = (uint8_t)(v >> 8); }
+      buf[p++] = (uint8_t)(v >> 8);
+      buf[p++] = (uint8_t)(v >> 16);
+      buf[p++] = (uint8_t)(v >> 24); }
     buf[p++] = (uint8_t)s->kind;
     { uint32_t v = (uint32_t)s->n_states;
       buf[p++] = (uint8_t)v;
@@ -483,6 +528,14 @@ static int enc_table_begin(const mflc_table_begin_t *s, uint8_t *buf, size_t cap
       buf[p++] = (uint8_t)v;
       buf[p++] = (uint8_t)(v >> 8); }
     buf[p++] = (uint8_t)s->frac_bits;
+    { uint16_t v = (uint16_t)s->default_value;
+      buf[p++] = (uint8_t)v;
+      buf[p++] = (uint8_t)(v >> 8); }
+    { uint32_t v = (uint32_t)s->n_records;
+      buf[p++] = (uint8_t)v;
+      buf[p++] = (uint8_t)(v >> 8);
+      buf[p++] = (uint8_t)(v >> 16);
+      buf[p++] = (uint8_t)(v >> 24); }
     { uint32_t v = (uint32_t)s->disc_hash;
       buf[p++] = (uint8_t)v;
       buf[p++] = (uint8_t)(v >> 8);
@@ -504,13 +557,15 @@ static int enc_table_begin(const mflc_table_begin_t *s, uint8_t *buf, size_t cap
 static int dec_table_begin(const uint8_t *buf, size_t len, mflc_table_begin_t *s)
 {
     size_t p = 0;
-    if (len != 23u) return -MFLC_ERROR_LENGTH;
+    if (len != 31u) return -MFLC_ERROR_LENGTH;
     s->table_id = (uint8_t)buf[p]; p += 1;
-    s->version = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
+    s->version = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->kind = (uint8_t)buf[p]; p += 1;
     s->n_states = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->n_actions = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
     s->frac_bits = (uint8_t)buf[p]; p += 1;
+    s->default_value = (int16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
+    s->n_records = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->disc_hash = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->size = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->crc32 = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
@@ -552,11 +607,13 @@ static int dec_table_chunk(const uint8_t *buf, size_t len, mflc_table_chunk_t *s
 static int enc_table_commit(const mflc_table_commit_t *s, uint8_t *buf, size_t cap)
 {
     size_t p = 0;
-    if (cap < 7u) return -MFLC_ERROR_NOSPACE;
+    if (cap < 9u) return -MFLC_ERROR_NOSPACE;
     buf[p++] = (uint8_t)s->table_id;
-    { uint16_t v = (uint16_t)s->version;
+    { uint32_t v = (uint32_t)s->version;
       buf[p++] = (uint8_t)v;
-      buf[p++] = (uint8_t)(v >> 8); }
+      buf[p++] = (uint8_t)(v >> 8);
+      buf[p++] = (uint8_t)(v >> 16);
+      buf[p++] = (uint8_t)(v >> 24); }
     { uint32_t v = (uint32_t)s->crc32;
       buf[p++] = (uint8_t)v;
       buf[p++] = (uint8_t)(v >> 8);
@@ -568,9 +625,9 @@ static int enc_table_commit(const mflc_table_commit_t *s, uint8_t *buf, size_t c
 static int dec_table_commit(const uint8_t *buf, size_t len, mflc_table_commit_t *s)
 {
     size_t p = 0;
-    if (len != 7u) return -MFLC_ERROR_LENGTH;
+    if (len != 9u) return -MFLC_ERROR_LENGTH;
     s->table_id = (uint8_t)buf[p]; p += 1;
-    s->version = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
+    s->version = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->crc32 = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     (void)p;
     return 0;
@@ -580,13 +637,15 @@ static int enc_table_status(const mflc_table_status_t *s, uint8_t *buf, size_t c
 {
     size_t p = 0;
     if (s->bitmap_len > 32u) return -MFLC_ERROR_RANGE;
-    if (cap < 17u + (size_t)s->bitmap_len * 1u) return -MFLC_ERROR_NOSPACE;
+    if (cap < 19u + (size_t)s->bitmap_len * 1u) return -MFLC_ERROR_NOSPACE;
     buf[p++] = (uint8_t)s->table_id;
     buf[p++] = (uint8_t)s->state;
     buf[p++] = (uint8_t)s->error;
-    { uint16_t v = (uint16_t)s->active_version;
+    { uint32_t v = (uint32_t)s->active_version;
       buf[p++] = (uint8_t)v;
-      buf[p++] = (uint8_t)(v >> 8); }
+      buf[p++] = (uint8_t)(v >> 8);
+      buf[p++] = (uint8_t)(v >> 16);
+      buf[p++] = (uint8_t)(v >> 24); }
     { uint32_t v = (uint32_t)s->active_crc32;
       buf[p++] = (uint8_t)v;
       buf[p++] = (uint8_t)(v >> 8);
@@ -612,16 +671,16 @@ static int enc_table_status(const mflc_table_status_t *s, uint8_t *buf, size_t c
 static int dec_table_status(const uint8_t *buf, size_t len, mflc_table_status_t *s)
 {
     size_t p = 0;
-    if (len < 17u || len > 49u || (len - 17u) % 1u != 0) return -MFLC_ERROR_LENGTH;
+    if (len < 19u || len > 51u || (len - 19u) % 1u != 0) return -MFLC_ERROR_LENGTH;
     s->table_id = (uint8_t)buf[p]; p += 1;
     s->state = (uint8_t)buf[p]; p += 1;
     s->error = (uint8_t)buf[p]; p += 1;
-    s->active_version = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
+    s->active_version = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->active_crc32 = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->received = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->missing = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
     s->first_missing = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
-    s->bitmap_len = (uint16_t)((len - 17u) / 1u);
+    s->bitmap_len = (uint16_t)((len - 19u) / 1u);
     for (uint16_t i = 0; i < s->bitmap_len; i++) {
         s->bitmap[i] = (uint8_t)buf[p]; p += 1;
     }
@@ -850,7 +909,7 @@ static int dec_episode(const uint8_t *buf, size_t len, mflc_episode_t *s)
 static int enc_telemetry(const mflc_telemetry_t *s, uint8_t *buf, size_t cap)
 {
     size_t p = 0;
-    if (cap < 26u) return -MFLC_ERROR_NOSPACE;
+    if (cap < 28u) return -MFLC_ERROR_NOSPACE;
     { uint32_t v = (uint32_t)s->tick;
       buf[p++] = (uint8_t)v;
       buf[p++] = (uint8_t)(v >> 8);
@@ -863,9 +922,11 @@ static int enc_telemetry(const mflc_telemetry_t *s, uint8_t *buf, size_t cap)
       buf[p++] = (uint8_t)(v >> 24); }
     buf[p++] = (uint8_t)s->mode;
     buf[p++] = (uint8_t)s->section;
-    { uint16_t v = (uint16_t)s->table_version;
+    { uint32_t v = (uint32_t)s->table_version;
       buf[p++] = (uint8_t)v;
-      buf[p++] = (uint8_t)(v >> 8); }
+      buf[p++] = (uint8_t)(v >> 8);
+      buf[p++] = (uint8_t)(v >> 16);
+      buf[p++] = (uint8_t)(v >> 24); }
     { uint32_t v = (uint32_t)s->table_crc32;
       buf[p++] = (uint8_t)v;
       buf[p++] = (uint8_t)(v >> 8);
@@ -891,12 +952,12 @@ static int enc_telemetry(const mflc_telemetry_t *s, uint8_t *buf, size_t cap)
 static int dec_telemetry(const uint8_t *buf, size_t len, mflc_telemetry_t *s)
 {
     size_t p = 0;
-    if (len != 26u) return -MFLC_ERROR_LENGTH;
+    if (len != 28u) return -MFLC_ERROR_LENGTH;
     s->tick = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->episode = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->mode = (uint8_t)buf[p]; p += 1;
     s->section = (uint8_t)buf[p]; p += 1;
-    s->table_version = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
+    s->table_version = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->table_crc32 = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->overruns = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
     s->failsafes = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
@@ -1155,6 +1216,8 @@ int mflc_msg_print(const mflc_msg_t *msg, char *out, size_t cap)
         if (appv(out, cap, &n, "n_states", (long long)s->n_states)) return -1;
         if (appv(out, cap, &n, "n_actions", (long long)s->n_actions)) return -1;
         if (appv(out, cap, &n, "frac_bits", (long long)s->frac_bits)) return -1;
+        if (appv(out, cap, &n, "default_value", (long long)s->default_value)) return -1;
+        if (appv(out, cap, &n, "n_records", (long long)s->n_records)) return -1;
         if (appv(out, cap, &n, "disc_hash", (long long)s->disc_hash)) return -1;
         if (appv(out, cap, &n, "size", (long long)s->size)) return -1;
         if (appv(out, cap, &n, "crc32", (long long)s->crc32)) return -1;
@@ -1503,7 +1566,7 @@ int mflc_msg_parse(const char *text, mflc_msg_t *msg)
         if (!(v = field_val(text, "table_id"))) return -1;
         s->table_id = (uint8_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "version"))) return -1;
-        s->version = (uint16_t)strtoll(v, NULL, 10);
+        s->version = (uint32_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "kind"))) return -1;
         s->kind = (uint8_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "n_states"))) return -1;
@@ -1512,6 +1575,10 @@ int mflc_msg_parse(const char *text, mflc_msg_t *msg)
         s->n_actions = (uint16_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "frac_bits"))) return -1;
         s->frac_bits = (uint8_t)strtoll(v, NULL, 10);
+        if (!(v = field_val(text, "default_value"))) return -1;
+        s->default_value = (int16_t)strtoll(v, NULL, 10);
+        if (!(v = field_val(text, "n_records"))) return -1;
+        s->n_records = (uint32_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "disc_hash"))) return -1;
         s->disc_hash = (uint32_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "size"))) return -1;
@@ -1539,7 +1606,7 @@ int mflc_msg_parse(const char *text, mflc_msg_t *msg)
         if (!(v = field_val(text, "table_id"))) return -1;
         s->table_id = (uint8_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "version"))) return -1;
-        s->version = (uint16_t)strtoll(v, NULL, 10);
+        s->version = (uint32_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "crc32"))) return -1;
         s->crc32 = (uint32_t)strtoll(v, NULL, 10);
         return 0;
@@ -1554,7 +1621,7 @@ int mflc_msg_parse(const char *text, mflc_msg_t *msg)
         if (!(v = field_val(text, "error"))) return -1;
         s->error = (uint8_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "active_version"))) return -1;
-        s->active_version = (uint16_t)strtoll(v, NULL, 10);
+        s->active_version = (uint32_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "active_crc32"))) return -1;
         s->active_crc32 = (uint32_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "received"))) return -1;
@@ -1669,7 +1736,7 @@ int mflc_msg_parse(const char *text, mflc_msg_t *msg)
         if (!(v = field_val(text, "section"))) return -1;
         s->section = (uint8_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "table_version"))) return -1;
-        s->table_version = (uint16_t)strtoll(v, NULL, 10);
+        s->table_version = (uint32_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "table_crc32"))) return -1;
         s->table_crc32 = (uint32_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "overruns"))) return -1;

@@ -17,7 +17,7 @@ extern "C" {
 #endif
 
 #define MFLC_PROTOCOL_VERSION 1u
-#define MFLC_SCHEMA_HASH 0x1ADF3F1Bu
+#define MFLC_SCHEMA_HASH 0x14F3FB90u
 #define MFLC_MAX_PAYLOAD 520u
 #define MFLC_TABLE_CHUNK_SIZE 512u
 #define MFLC_MSG_COUNT 25u
@@ -120,14 +120,14 @@ enum mflc_table_state {
 #define MFLC_MSG_TELEMETRY 24u
 #define MFLC_MSG_TEXT 25u
 
-/* HELLO (host->fw): Opens a session: the host's protocol version and schema hash. Answered by HELLO_ACK or ERROR(VERSION). */
+/* HELLO (host->fw): Opens a session: the host's protocol version and schema hash. Always answered by HELLO_ACK (frozen, so a peer on any version can read it); on a mismatch ERROR(VERSION) comes first and the firmware refuses every other message of that host. */
 typedef struct {
     uint8_t protocol_version; /* protocol version of the sender */
     uint32_t schema_hash; /* CRC-32 of the sender's canonical schema (PROTOCOL.md) */
     uint32_t nonce; /* echoed in HELLO_ACK, pairs the reply with the request */
 } mflc_hello_t;
 
-/* HELLO_ACK (fw->host): The firmware's identity and capacities; sent only when versions and schema hashes match. */
+/* HELLO_ACK (fw->host): The firmware's identity, versions and capacities (the reply to HELLO). */
 typedef struct {
     uint8_t protocol_version; /* protocol version of the firmware */
     uint32_t schema_hash; /* CRC-32 of the firmware's canonical schema */
@@ -140,7 +140,7 @@ typedef struct {
     uint16_t max_payload; /* largest payload the firmware accepts [B] */
 } mflc_hello_ack_t;
 
-/* ERROR (both): Negative acknowledgement: the message `msg_id` was refused with `code`; `detail` is code specific (for VERSION: the receiver's protocol version in the low byte). */
+/* ERROR (both): Negative acknowledgement: the message `msg_id` was refused with `code`; `detail` is code specific (for VERSION: the receiver's schema hash). */
 typedef struct {
     uint8_t msg_id; /* id of the refused message (0: a frame that did not decode) */
     uint8_t code; /* why */
@@ -224,11 +224,13 @@ typedef struct {
 /* TABLE_BEGIN (host->fw): Starts a transfer into the staging slot of table `table_id`. Refused with ERROR(DIMS|QFORMAT|HASH|VERSION|NOSPACE). */
 typedef struct {
     uint8_t table_id; /* which table (0..max_tables-1) */
-    uint16_t version; /* table version; must differ from the active one */
-    uint8_t kind; /* 0 dense int16 row-major [state][action]; 1 compact (firmware/core/qtable.h) */
+    uint32_t version; /* table version; must be newer than the active one */
+    uint8_t kind; /* 0 dense int16 row-major [state][action]; 1 sparse records (firmware/core/qtable.h) */
     uint32_t n_states; /* number of states */
     uint16_t n_actions; /* number of actions */
     uint8_t frac_bits; /* fractional bits of the int16 entries (Q-format) */
+    int16_t default_value; /* sparse: value of every entry without a record; dense: 0 */
+    uint32_t n_records; /* sparse: records in the image; dense: 0 */
     uint32_t disc_hash; /* CRC-32 of the discretisation (firmware/core/discretise.h) */
     uint32_t size; /* bytes that follow in chunks [B] */
     uint32_t crc32; /* CRC-32 (IEEE) of those bytes */
@@ -245,7 +247,7 @@ typedef struct {
 /* TABLE_COMMIT (host->fw): Asks the firmware to verify the staging table; if complete and the CRC matches it becomes active at the next tick boundary. Answered by TABLE_STATUS. */
 typedef struct {
     uint8_t table_id; /* which table */
-    uint16_t version; /* version given in TABLE_BEGIN */
+    uint32_t version; /* version given in TABLE_BEGIN */
     uint32_t crc32; /* CRC-32 given in TABLE_BEGIN */
 } mflc_table_commit_t;
 
@@ -254,7 +256,7 @@ typedef struct {
     uint8_t table_id; /* which table */
     uint8_t state; /* staging state */
     uint8_t error; /* last error of this table's transfer */
-    uint16_t active_version; /* version of the active table (0: none) */
+    uint32_t active_version; /* version of the active table (0: the built-in initial table) */
     uint32_t active_crc32; /* CRC-32 of the active table */
     uint32_t received; /* bytes of the staging table received [B] */
     uint16_t missing; /* number of chunks still missing */
@@ -324,7 +326,7 @@ typedef struct {
     uint32_t episode; /* current episode */
     uint8_t mode; /* mode */
     uint8_t section; /* control section (as ACT_CART.section) */
-    uint16_t table_version; /* version of table 0 in use */
+    uint32_t table_version; /* version of table 0 in use */
     uint32_t table_crc32; /* CRC-32 of table 0 in use */
     uint16_t overruns; /* ticks that overran their period */
     uint16_t failsafes; /* times the failsafe engaged */
@@ -371,6 +373,61 @@ typedef struct {
         mflc_text_t text;
     } u;
 } mflc_msg_t;
+
+/* Typed parameters (schema [[param]]): ids, and the table of their types, ranges and defaults. */
+enum mflc_param_type { MFLC_PARAM_I32 = 0, MFLC_PARAM_Q16 = 1, MFLC_PARAM_U32 = 2 };
+#define MFLC_PARAM_DESIGN 1u /* design run by the firmware (enum design) */
+#define MFLC_PARAM_FAILSAFE_TICKS 2u /* ticks without a valid host frame before safe mode (HIL sensor frames do not count) */
+#define MFLC_PARAM_FAILSAFE_MODE 3u /* 0 safe output (0 V), 1 PD hold of the position at entry */
+#define MFLC_PARAM_TRACK_MIN 4u /* constraint guard: cart position below this engages safe mode [m] */
+#define MFLC_PARAM_TRACK_MAX 5u /* constraint guard: cart position above this engages safe mode [m] */
+#define MFLC_PARAM_TELEMETRY_TICKS 6u /* ticks between TELEMETRY messages (0: none) */
+#define MFLC_PARAM_ROULETTE_FLOOR 7u /* roulette weight of the worst action, in table LSB (41 = 0.01 in Q3.12) */
+#define MFLC_PARAM_FRAC_BITS 8u /* fractional bits the firmware expects of table entries */
+#define MFLC_PARAM_V_LIMIT 9u /* actuator saturation |V| (cart motor voltage) [V] */
+#define MFLC_PARAM_EXPERIENCE 10u /* stream EXPERIENCE records (1) or not (0) */
+#define MFLC_PARAM_D1_X_MIN 20u /* state axis x: first grid point [m] */
+#define MFLC_PARAM_D1_X_MAX 21u /* state axis x: last grid point [m] */
+#define MFLC_PARAM_D1_X_STEP 22u /* state axis x: grid step [m] */
+#define MFLC_PARAM_D1_W_MIN 23u /* state axis omega: first grid point [rad/s] */
+#define MFLC_PARAM_D1_W_MAX 24u /* state axis omega: last grid point [rad/s] */
+#define MFLC_PARAM_D1_W_STEP 25u /* state axis omega: grid step [rad/s] */
+#define MFLC_PARAM_D1_DX_MIN 26u /* action axis dx: first substitute target displacement [m] */
+#define MFLC_PARAM_D1_DX_MAX 27u /* action axis dx: last displacement [m] */
+#define MFLC_PARAM_D1_DX_STEP 28u /* action axis dx: step [m] */
+#define MFLC_PARAM_D1_SWING_KP 30u /* swing section PD to x_T: proportional gain [V/m] */
+#define MFLC_PARAM_D1_SWING_KD 31u /* swing section PD: derivative gain on the cart velocity [V/(m/s)] */
+#define MFLC_PARAM_D1_POLE_KP 32u /* inverted section pole PD: gain on theta [V/rad] (sign per plant convention) */
+#define MFLC_PARAM_D1_POLE_KD 33u /* inverted section pole PD: gain on omega [V/(rad/s)] */
+#define MFLC_PARAM_D1_CART_KP 34u /* inverted section cart outer PD: gain on x [V/m] */
+#define MFLC_PARAM_D1_CART_KD 35u /* inverted section cart outer PD: gain on the cart velocity [V/(m/s)] */
+#define MFLC_PARAM_D1_INIT_KP 36u /* initialisation section PD to x_home: proportional gain [V/m] */
+#define MFLC_PARAM_D1_INIT_KD 37u /* initialisation section PD: derivative gain [V/(m/s)] */
+#define MFLC_PARAM_D1_INIT_DAMP 38u /* initialisation swing attenuation: u += -init_damp * omega [V/(rad/s)] */
+#define MFLC_PARAM_D1_CAPTURE 39u /* swing -> inverted when |theta| < capture [rad] */
+#define MFLC_PARAM_D1_RELEASE 40u /* inverted -> initialisation when |theta| > release [rad] */
+#define MFLC_PARAM_D1_HOLD_TICKS 41u /* inverted -> initialisation after this many ticks (seed: 3 s); 0 never */
+#define MFLC_PARAM_D1_MAX_RENEWALS 42u /* swing -> initialisation after this many decisions without capture (seed 2.3.1.4: 10); 0 never */
+#define MFLC_PARAM_D1_HOME_TOL 43u /* initialisation done when |x - x_home| <= home_tol [m] */
+#define MFLC_PARAM_D1_HOME_V_TOL 44u /* and |v| <= home_v_tol [m/s] */
+#define MFLC_PARAM_D1_HOME_W_TOL 45u /* and |omega| <= home_w_tol [rad/s] */
+#define MFLC_PARAM_D1_RENEW 46u /* decision rule: 0 on reaching x_T, 1 at omega zero crossings, 2 every max_ticks */
+#define MFLC_PARAM_D1_REACH_TOL 47u /* rule 0: x_T reached when |x - x_T| <= reach_tol [m] */
+#define MFLC_PARAM_D1_MAX_TICKS 48u /* decision timeout (rules 0, 1) or period (rule 2) [ticks] */
+#define MFLC_PARAM_D1_CX_MIN 49u /* direct constraint: x <= cx_min is a constraint encounter -> initialisation [m] */
+#define MFLC_PARAM_D1_CX_MAX 50u /* direct constraint: x >= cx_max is a constraint encounter -> initialisation [m] */
+#define MFLC_PARAM_COUNT 40u
+
+typedef struct {
+    uint16_t id;
+    uint8_t type;      /* enum mflc_param_type */
+    uint8_t idle_only; /* settable only in mode IDLE */
+    int32_t min, max, def; /* raw values (Q16.16 for MFLC_PARAM_Q16) */
+    const char *name;
+} mflc_param_info_t;
+
+/* All parameters, sorted by id. */
+extern const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT];
 
 /* Static facts about one message id. */
 typedef struct {

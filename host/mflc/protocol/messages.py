@@ -13,7 +13,7 @@ from typing import ClassVar
 from mflc.errors import DecodeError, EncodeError
 
 PROTOCOL_VERSION = 1
-SCHEMA_HASH = 0x1ADF3F1B
+SCHEMA_HASH = 0x14F3FB90
 MAX_PAYLOAD = 520
 TABLE_CHUNK_SIZE = 512
 
@@ -124,7 +124,7 @@ class Message:
 
 @dataclass
 class HelloMsg(Message):
-    """Opens a session: the host's protocol version and schema hash. Answered by HELLO_ACK or ERROR(VERSION). (host->fw)"""
+    """Opens a session: the host's protocol version and schema hash. Always answered by HELLO_ACK (frozen, so a peer on any version can read it); on a mismatch ERROR(VERSION) comes first and the firmware refuses every other message of that host. (host->fw)"""
 
     ID: ClassVar[int] = 1
     NAME: ClassVar[str] = "HELLO"
@@ -155,7 +155,7 @@ class HelloMsg(Message):
 
 @dataclass
 class HelloAckMsg(Message):
-    """The firmware's identity and capacities; sent only when versions and schema hashes match. (fw->host)"""
+    """The firmware's identity, versions and capacities (the reply to HELLO). (fw->host)"""
 
     ID: ClassVar[int] = 2
     NAME: ClassVar[str] = "HELLO_ACK"
@@ -192,7 +192,7 @@ class HelloAckMsg(Message):
 
 @dataclass
 class ErrorMsg(Message):
-    """Negative acknowledgement: the message `msg_id` was refused with `code`; `detail` is code specific (for VERSION: the receiver's protocol version in the low byte). (both)"""
+    """Negative acknowledgement: the message `msg_id` was refused with `code`; `detail` is code specific (for VERSION: the receiver's schema hash). (both)"""
 
     ID: ClassVar[int] = 3
     NAME: ClassVar[str] = "ERROR"
@@ -511,26 +511,28 @@ class TableBeginMsg(Message):
 
     ID: ClassVar[int] = 12
     NAME: ClassVar[str] = "TABLE_BEGIN"
-    CRC_EXTRA: ClassVar[int] = 29
+    CRC_EXTRA: ClassVar[int] = 0
     PRIORITY: ClassVar[int] = 6
-    FIXED_LEN: ClassVar[int] = 23
-    MAX_LEN: ClassVar[int] = 23
+    FIXED_LEN: ClassVar[int] = 31
+    MAX_LEN: ClassVar[int] = 31
     FROZEN: ClassVar[bool] = False
-    _FMT: ClassVar[struct.Struct] = struct.Struct("<BHBIHBIII")
+    _FMT: ClassVar[struct.Struct] = struct.Struct("<BIBIHBhIIII")
 
     table_id: int = 0  # which table (0..max_tables-1)
-    version: int = 0  # table version; must differ from the active one
-    kind: int = 0  # 0 dense int16 row-major [state][action]; 1 compact (firmware/core/qtable.h)
+    version: int = 0  # table version; must be newer than the active one
+    kind: int = 0  # 0 dense int16 row-major [state][action]; 1 sparse records (firmware/core/qtable.h)
     n_states: int = 0  # number of states
     n_actions: int = 0  # number of actions
     frac_bits: int = 0  # fractional bits of the int16 entries (Q-format)
+    default_value: int = 0  # sparse: value of every entry without a record; dense: 0
+    n_records: int = 0  # sparse: records in the image; dense: 0
     disc_hash: int = 0  # CRC-32 of the discretisation (firmware/core/discretise.h)
     size: int = 0  # bytes that follow in chunks [B]
     crc32: int = 0  # CRC-32 (IEEE) of those bytes
 
     def encode(self) -> bytes:
         try:
-            out = self._FMT.pack(self.table_id, self.version, self.kind, self.n_states, self.n_actions, self.frac_bits, self.disc_hash, self.size, self.crc32)
+            out = self._FMT.pack(self.table_id, self.version, self.kind, self.n_states, self.n_actions, self.frac_bits, self.default_value, self.n_records, self.disc_hash, self.size, self.crc32)
         except struct.error as e:
             raise EncodeError(f"TABLE_BEGIN: {e}") from e
         return out
@@ -538,9 +540,9 @@ class TableBeginMsg(Message):
     @classmethod
     def decode(cls, payload: bytes) -> TableBeginMsg:
         if len(payload) != cls.FIXED_LEN:
-            raise DecodeError(f"TABLE_BEGIN: payload of {len(payload)} B, expected 23", "length")
+            raise DecodeError(f"TABLE_BEGIN: payload of {len(payload)} B, expected 31", "length")
         vals = cls._FMT.unpack_from(payload, 0)
-        return cls(table_id=vals[0], version=vals[1], kind=vals[2], n_states=vals[3], n_actions=vals[4], frac_bits=vals[5], disc_hash=vals[6], size=vals[7], crc32=vals[8])
+        return cls(table_id=vals[0], version=vals[1], kind=vals[2], n_states=vals[3], n_actions=vals[4], frac_bits=vals[5], default_value=vals[6], n_records=vals[7], disc_hash=vals[8], size=vals[9], crc32=vals[10])
 
 @dataclass
 class TableChunkMsg(Message):
@@ -590,12 +592,12 @@ class TableCommitMsg(Message):
 
     ID: ClassVar[int] = 14
     NAME: ClassVar[str] = "TABLE_COMMIT"
-    CRC_EXTRA: ClassVar[int] = 237
+    CRC_EXTRA: ClassVar[int] = 189
     PRIORITY: ClassVar[int] = 6
-    FIXED_LEN: ClassVar[int] = 7
-    MAX_LEN: ClassVar[int] = 7
+    FIXED_LEN: ClassVar[int] = 9
+    MAX_LEN: ClassVar[int] = 9
     FROZEN: ClassVar[bool] = False
-    _FMT: ClassVar[struct.Struct] = struct.Struct("<BHI")
+    _FMT: ClassVar[struct.Struct] = struct.Struct("<BII")
 
     table_id: int = 0  # which table
     version: int = 0  # version given in TABLE_BEGIN
@@ -611,7 +613,7 @@ class TableCommitMsg(Message):
     @classmethod
     def decode(cls, payload: bytes) -> TableCommitMsg:
         if len(payload) != cls.FIXED_LEN:
-            raise DecodeError(f"TABLE_COMMIT: payload of {len(payload)} B, expected 7", "length")
+            raise DecodeError(f"TABLE_COMMIT: payload of {len(payload)} B, expected 9", "length")
         vals = cls._FMT.unpack_from(payload, 0)
         return cls(table_id=vals[0], version=vals[1], crc32=vals[2])
 
@@ -621,12 +623,12 @@ class TableStatusMsg(Message):
 
     ID: ClassVar[int] = 15
     NAME: ClassVar[str] = "TABLE_STATUS"
-    CRC_EXTRA: ClassVar[int] = 59
+    CRC_EXTRA: ClassVar[int] = 158
     PRIORITY: ClassVar[int] = 5
-    FIXED_LEN: ClassVar[int] = 17
-    MAX_LEN: ClassVar[int] = 49
+    FIXED_LEN: ClassVar[int] = 19
+    MAX_LEN: ClassVar[int] = 51
     FROZEN: ClassVar[bool] = False
-    _FMT: ClassVar[struct.Struct] = struct.Struct("<BBBHIIHH")
+    _FMT: ClassVar[struct.Struct] = struct.Struct("<BBBIIIHH")
     _ELEM: ClassVar[str] = "B"
     _ELEM_SIZE: ClassVar[int] = 1
     _VAR_MAX: ClassVar[int] = 32
@@ -634,7 +636,7 @@ class TableStatusMsg(Message):
     table_id: int = 0  # which table
     state: int = 0  # staging state
     error: int = 0  # last error of this table's transfer
-    active_version: int = 0  # version of the active table (0: none)
+    active_version: int = 0  # version of the active table (0: the built-in initial table)
     active_crc32: int = 0  # CRC-32 of the active table
     received: int = 0  # bytes of the staging table received [B]
     missing: int = 0  # number of chunks still missing
@@ -659,7 +661,7 @@ class TableStatusMsg(Message):
     def decode(cls, payload: bytes) -> TableStatusMsg:
         n, rem = divmod(len(payload) - cls.FIXED_LEN, cls._ELEM_SIZE)
         if len(payload) < cls.FIXED_LEN or len(payload) > cls.MAX_LEN or rem:
-            raise DecodeError(f"TABLE_STATUS: payload of {len(payload)} B is not 17 + k*1 <= 49", "length")
+            raise DecodeError(f"TABLE_STATUS: payload of {len(payload)} B is not 19 + k*1 <= 51", "length")
         vals = cls._FMT.unpack_from(payload, 0)
         return cls(table_id=vals[0], state=vals[1], error=vals[2], active_version=vals[3], active_crc32=vals[4], received=vals[5], missing=vals[6], first_missing=vals[7], bitmap=bytes(payload[cls.FIXED_LEN:]))
 
@@ -918,12 +920,12 @@ class TelemetryMsg(Message):
 
     ID: ClassVar[int] = 24
     NAME: ClassVar[str] = "TELEMETRY"
-    CRC_EXTRA: ClassVar[int] = 129
+    CRC_EXTRA: ClassVar[int] = 106
     PRIORITY: ClassVar[int] = 4
-    FIXED_LEN: ClassVar[int] = 26
-    MAX_LEN: ClassVar[int] = 26
+    FIXED_LEN: ClassVar[int] = 28
+    MAX_LEN: ClassVar[int] = 28
     FROZEN: ClassVar[bool] = False
-    _FMT: ClassVar[struct.Struct] = struct.Struct("<IIBBHIHHHI")
+    _FMT: ClassVar[struct.Struct] = struct.Struct("<IIBBIIHHHI")
 
     tick: int = 0  # control tick counter
     episode: int = 0  # current episode
@@ -946,7 +948,7 @@ class TelemetryMsg(Message):
     @classmethod
     def decode(cls, payload: bytes) -> TelemetryMsg:
         if len(payload) != cls.FIXED_LEN:
-            raise DecodeError(f"TELEMETRY: payload of {len(payload)} B, expected 26", "length")
+            raise DecodeError(f"TELEMETRY: payload of {len(payload)} B, expected 28", "length")
         vals = cls._FMT.unpack_from(payload, 0)
         return cls(tick=vals[0], episode=vals[1], mode=vals[2], section=vals[3], table_version=vals[4], table_crc32=vals[5], overruns=vals[6], failsafes=vals[7], rx_errors=vals[8], decisions=vals[9])
 
@@ -991,6 +993,76 @@ class TextMsg(Message):
             raise DecodeError(f"TEXT: payload of {len(payload)} B is not 3 + k*1 <= 67", "length")
         vals = cls._FMT.unpack_from(payload, 0)
         return cls(severity=vals[0], code=vals[1], text=bytes(payload[cls.FIXED_LEN:]))
+
+
+@dataclass(frozen=True)
+class ParamInfo:
+    """A typed firmware parameter: raw values are Q16.16 for type "q16"."""
+
+    id: int
+    name: str
+    type: str
+    min: int
+    max: int
+    default: int
+    idle_only: bool
+    doc: str
+
+    def to_raw(self, value: float) -> int:
+        """SI value -> raw integer (rounded for q16); raises EncodeError outside [min, max]."""
+        raw = int(round(value * 65536)) if self.type == "q16" else int(value)
+        if not self.min <= raw <= self.max:
+            raise EncodeError(f"parameter {self.name}={value} outside [{self.from_raw(self.min)}, {self.from_raw(self.max)}]")
+        return raw
+
+    def from_raw(self, raw: int) -> float:
+        """raw integer -> SI value."""
+        return raw / 65536 if self.type == "q16" else raw
+
+
+PARAMS: dict[str, ParamInfo] = {
+    "design": ParamInfo(1, "design", "u32", 0, 4, 1, True, 'design run by the firmware (enum design)'),
+    "failsafe_ticks": ParamInfo(2, "failsafe_ticks", "u32", 1, 100000, 50, False, 'ticks without a valid host frame before safe mode (HIL sensor frames do not count)'),
+    "failsafe_mode": ParamInfo(3, "failsafe_mode", "u32", 0, 1, 1, False, '0 safe output (0 V), 1 PD hold of the position at entry'),
+    "track_min": ParamInfo(4, "track_min", "q16", -655360, 0, -65536, False, 'constraint guard: cart position below this engages safe mode [m]'),
+    "track_max": ParamInfo(5, "track_max", "q16", 0, 655360, 65536, False, 'constraint guard: cart position above this engages safe mode [m]'),
+    "telemetry_ticks": ParamInfo(6, "telemetry_ticks", "u32", 0, 100000, 100, False, 'ticks between TELEMETRY messages (0: none)'),
+    "roulette_floor": ParamInfo(7, "roulette_floor", "i32", 1, 32767, 41, False, 'roulette weight of the worst action, in table LSB (41 = 0.01 in Q3.12)'),
+    "frac_bits": ParamInfo(8, "frac_bits", "u32", 0, 15, 12, True, 'fractional bits the firmware expects of table entries'),
+    "v_limit": ParamInfo(9, "v_limit", "q16", 0, 19660800, 1572864, False, 'actuator saturation |V| (cart motor voltage) [V]'),
+    "experience": ParamInfo(10, "experience", "u32", 0, 1, 1, False, 'stream EXPERIENCE records (1) or not (0)'),
+    "d1_x_min": ParamInfo(20, "d1_x_min", "q16", -655360, 655360, -65536, True, 'state axis x: first grid point [m]'),
+    "d1_x_max": ParamInfo(21, "d1_x_max", "q16", -655360, 655360, 65536, True, 'state axis x: last grid point [m]'),
+    "d1_x_step": ParamInfo(22, "d1_x_step", "q16", 66, 655360, 13107, True, 'state axis x: grid step [m]'),
+    "d1_w_min": ParamInfo(23, "d1_w_min", "q16", -6553600, 6553600, -917504, True, 'state axis omega: first grid point [rad/s]'),
+    "d1_w_max": ParamInfo(24, "d1_w_max", "q16", -6553600, 6553600, 917504, True, 'state axis omega: last grid point [rad/s]'),
+    "d1_w_step": ParamInfo(25, "d1_w_step", "q16", 66, 6553600, 131072, True, 'state axis omega: grid step [rad/s]'),
+    "d1_dx_min": ParamInfo(26, "d1_dx_min", "q16", -327680, 327680, -13107, True, 'action axis dx: first substitute target displacement [m]'),
+    "d1_dx_max": ParamInfo(27, "d1_dx_max", "q16", -327680, 327680, 13107, True, 'action axis dx: last displacement [m]'),
+    "d1_dx_step": ParamInfo(28, "d1_dx_step", "q16", 66, 327680, 3277, True, 'action axis dx: step [m]'),
+    "d1_swing_kp": ParamInfo(30, "d1_swing_kp", "q16", -655360000, 655360000, 3932160, False, 'swing section PD to x_T: proportional gain [V/m]'),
+    "d1_swing_kd": ParamInfo(31, "d1_swing_kd", "q16", -655360000, 655360000, 524288, False, 'swing section PD: derivative gain on the cart velocity [V/(m/s)]'),
+    "d1_pole_kp": ParamInfo(32, "d1_pole_kp", "q16", -655360000, 655360000, -9830400, False, 'inverted section pole PD: gain on theta [V/rad] (sign per plant convention)'),
+    "d1_pole_kd": ParamInfo(33, "d1_pole_kd", "q16", -655360000, 655360000, -1310720, False, 'inverted section pole PD: gain on omega [V/(rad/s)]'),
+    "d1_cart_kp": ParamInfo(34, "d1_cart_kp", "q16", -655360000, 655360000, -655360, False, 'inverted section cart outer PD: gain on x [V/m]'),
+    "d1_cart_kd": ParamInfo(35, "d1_cart_kd", "q16", -655360000, 655360000, -786432, False, 'inverted section cart outer PD: gain on the cart velocity [V/(m/s)]'),
+    "d1_init_kp": ParamInfo(36, "d1_init_kp", "q16", -655360000, 655360000, 1966080, False, 'initialisation section PD to x_home: proportional gain [V/m]'),
+    "d1_init_kd": ParamInfo(37, "d1_init_kd", "q16", -655360000, 655360000, 655360, False, 'initialisation section PD: derivative gain [V/(m/s)]'),
+    "d1_init_damp": ParamInfo(38, "d1_init_damp", "q16", -65536000, 65536000, 0, False, 'initialisation swing attenuation: u += -init_damp * omega [V/(rad/s)]'),
+    "d1_capture": ParamInfo(39, "d1_capture", "q16", 0, 209715, 22938, False, 'swing -> inverted when |theta| < capture [rad]'),
+    "d1_release": ParamInfo(40, "d1_release", "q16", 0, 209715, 52429, False, 'inverted -> initialisation when |theta| > release [rad]'),
+    "d1_hold_ticks": ParamInfo(41, "d1_hold_ticks", "u32", 0, 1000000, 300, False, 'inverted -> initialisation after this many ticks (seed: 3 s); 0 never'),
+    "d1_max_renewals": ParamInfo(42, "d1_max_renewals", "u32", 0, 1000000, 0, False, 'swing -> initialisation after this many decisions without capture (seed 2.3.1.4: 10); 0 never'),
+    "d1_home_tol": ParamInfo(43, "d1_home_tol", "q16", 0, 655360, 3277, False, 'initialisation done when |x - x_home| <= home_tol [m]'),
+    "d1_home_v_tol": ParamInfo(44, "d1_home_v_tol", "q16", 0, 655360, 3277, False, 'and |v| <= home_v_tol [m/s]'),
+    "d1_home_w_tol": ParamInfo(45, "d1_home_w_tol", "q16", 0, 6553600, 32768, False, 'and |omega| <= home_w_tol [rad/s]'),
+    "d1_renew": ParamInfo(46, "d1_renew", "u32", 0, 2, 0, False, 'decision rule: 0 on reaching x_T, 1 at omega zero crossings, 2 every max_ticks'),
+    "d1_reach_tol": ParamInfo(47, "d1_reach_tol", "q16", 0, 655360, 1311, False, 'rule 0: x_T reached when |x - x_T| <= reach_tol [m]'),
+    "d1_max_ticks": ParamInfo(48, "d1_max_ticks", "u32", 1, 100000, 50, False, 'decision timeout (rules 0, 1) or period (rule 2) [ticks]'),
+    "d1_cx_min": ParamInfo(49, "d1_cx_min", "q16", -655360, 655360, -655360, False, 'direct constraint: x <= cx_min is a constraint encounter -> initialisation [m]'),
+    "d1_cx_max": ParamInfo(50, "d1_cx_max", "q16", -655360, 655360, 655360, False, 'direct constraint: x >= cx_max is a constraint encounter -> initialisation [m]'),
+}
+PARAMS_BY_ID: dict[int, ParamInfo] = {p.id: p for p in PARAMS.values()}
 
 
 MESSAGES: dict[int, type[Message]] = {
