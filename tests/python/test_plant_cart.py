@@ -7,6 +7,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hil_sim.plants.cart_pendulum import (
     LEAN_PD_KD_V_S_PER_RAD,
@@ -243,3 +245,21 @@ def test_voltage_linearisation_and_params_from_dict() -> None:
     assert q.cart_friction_d == 3.0 and isinstance(q.cart_friction_d, float) and q.substeps == 4
     with pytest.raises(ValueError):
         CartPendulumParams.from_dict({"cart_mas_kg": 3.0})
+
+
+@given(
+    theta0=st.floats(min_value=-math.pi, max_value=math.pi),
+    omega0=st.floats(min_value=-10.0, max_value=10.0),
+    xdot0=st.floats(min_value=-2.0, max_value=2.0),
+)
+@settings(max_examples=30, deadline=None)
+def test_energy_never_increases_with_friction_and_no_input(theta0: float, omega0: float, xdot0: float) -> None:
+    """Passivity: with c, d, k_e > 0 and V = 0 the mechanical energy can only decrease."""
+    plant = CartPendulum(replace(CartPendulumParams(), track_limit_m=math.inf))
+    plant.reset(options={"state": [0.0, xdot0, theta0, omega0]})
+    e_prev = plant.energy()
+    for _ in range(200):
+        plant.step(0.0)
+        e = plant.energy()
+        assert e <= e_prev + 1e-9
+        e_prev = e
