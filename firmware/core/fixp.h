@@ -26,7 +26,7 @@ _Static_assert((-3 >> 1) == -2, "arithmetic right shift required");
 /* Compile-time Q16.16 constant from thousandths: Q16_MILLI(-250) = -0.25. */
 #define Q16_MILLI(m) Q16_RATIO((m), 1000)
 /* Compile-time Q16.16 constant from an integer. */
-#define Q16_INT(i) ((q16_t)((i) * 65536))
+#define Q16_INT(i) ((q16_t)((int64_t)(i) * 65536))
 
 /* pi = 3.14159265... * 65536 = 205887.42 -> 205887 (error 0.42 LSB). */
 #define Q16_PI ((q16_t)205887)
@@ -34,8 +34,8 @@ _Static_assert((-3 >> 1) == -2, "arithmetic right shift required");
 #define Q16_TWO_PI ((q16_t)(2 * 205887))
 /* pi/2 = 102943.71 -> 102944. */
 #define Q16_HALF_PI ((q16_t)102944)
-/* Standard gravity 9.80665 m/s^2 = 642689.6 -> 642690. */
-#define Q16_G ((q16_t)642690)
+/* Standard gravity 9.80665 m/s^2 = 642688.6 -> 642689. */
+#define Q16_G ((q16_t)642689)
 
 /* Saturate a 64-bit value to int32 (Q16.16 or any int32 format). */
 static inline int32_t q16_sat32(int64_t x)
