@@ -51,6 +51,7 @@ else()
 endif()
 option(MFLC_BUILD_TESTS "build the host C unit tests (tests/c), posix port only" ${_tests_default})
 option(MFLC_SANITIZE "build with AddressSanitizer + UndefinedBehaviorSanitizer (posix port)" OFF)
+option(MFLC_STM32_CCM "stm32f405: put MFLC_CCM objects in the 64 KB CCM (board-only image: QEMU has no CCM)" OFF)
 option(MFLC_FORBID_FLOAT "fail the stm32f405 link if the image calls soft-float helpers" OFF)
 set(MFLC_UART_BAUD 115200 CACHE STRING "USART1 baud rate of the stm32f405 port (ignored by QEMU)")
 
@@ -120,7 +121,11 @@ else()
   # the loops in libc_min.c must stay loops (GCC would turn them into calls to memcpy/memset)
   set_source_files_properties(port/stm32f405/libc_min.c PROPERTIES
     COMPILE_OPTIONS "-fno-tree-loop-distribute-patterns;-fno-strict-aliasing")
-  set(MFLC_LDSCRIPT ${MFLC_FW_DIR}/port/stm32f405/stm32f405.ld)
+  if(MFLC_STM32_CCM)
+    set(MFLC_LDSCRIPT ${MFLC_FW_DIR}/port/stm32f405/stm32f405_ccm.ld)
+  else()
+    set(MFLC_LDSCRIPT ${MFLC_FW_DIR}/port/stm32f405/stm32f405.ld)
+  endif()
 endif()
 
 # mflc_add_firmware(<name> <sources...>): one firmware image = port + app sources + core.
@@ -131,10 +136,11 @@ function(mflc_add_firmware name)
     target_link_libraries(${name} PRIVATE mflc_core)
   endif()
   if(MFLC_PORT STREQUAL "stm32f405")
-    set_target_properties(${name} PROPERTIES SUFFIX ".elf" LINK_DEPENDS ${MFLC_LDSCRIPT})
+    set_target_properties(${name} PROPERTIES SUFFIX ".elf" LINK_DEPENDS
+      "${MFLC_LDSCRIPT};${MFLC_FW_DIR}/port/stm32f405/stm32f405_memory.ld;${MFLC_FW_DIR}/port/stm32f405/stm32f405_sections.ld")
     # -nostdlib: no newlib at all; libc_min.c provides memcpy/memmove/memset/memcmp, libgcc the
     # 64-bit division helpers.
-    target_link_options(${name} PRIVATE -nostdlib -T${MFLC_LDSCRIPT} -Wl,--gc-sections
+    target_link_options(${name} PRIVATE -nostdlib -L${MFLC_FW_DIR}/port/stm32f405 -T${MFLC_LDSCRIPT} -Wl,--gc-sections
       -Wl,-Map=${CMAKE_CURRENT_BINARY_DIR}/${name}.map -Wl,--print-memory-usage -Wl,--no-warn-rwx-segments)
     target_link_libraries(${name} PRIVATE gcc)
     if(MFLC_FORBID_FLOAT)

@@ -7,14 +7,30 @@
  *   'B'         -> uint8  port_board()
  *   'E' b       -> b                         (echo)
  *   'Q' code    -> port_exit(code)
+ *   'C'         -> uint32 checksum of initialised .data and MFLC_CCM objects (0x88487766 when
+ *                  start-up copied them correctly)
  *   'F'         -> executes a trap instruction (tests the HardFault report and exit code 101 on the MCU)
  *   other       -> '?'
  */
 #include <stdint.h>
 
 #include "port.h"
+#include "port_attr.h"
 
 void app_run(void);
+
+/* start-up must copy these from flash (.data, .ccmram) and zero the table */
+static MFLC_CCM uint32_t ccm_init[2] = {0x12345678u, 0x9abcdef0u};
+static MFLC_CCM uint8_t ccm_table[4096];
+static uint32_t data_init = 0x00c0ffeeu;
+
+static uint32_t memory_checksum(void)
+{
+    uint32_t sum = ccm_init[0] ^ ccm_init[1] ^ data_init;
+    for (size_t i = 0; i < sizeof ccm_table; i++)
+        sum += ccm_table[i];
+    return sum;
+}
 
 static void put_u32(uint32_t v)
 {
@@ -53,6 +69,8 @@ void app_run(void)
                 put_u32(ticks);
             } else if (c == 'M') {
                 put_u32(port_millis());
+            } else if (c == 'C') {
+                put_u32(memory_checksum());
             } else if (c == 'F') {
                 __builtin_trap();
             } else if (c == 'B') {

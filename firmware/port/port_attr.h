@@ -1,9 +1,11 @@
 /* port_attr.h - port-neutral placement and compiler attributes for the core and the application.
  *
- * MFLC_CCM puts a large object (Q tables, buffers) into the STM32F405's 64 KB core-coupled RAM at
- * 0x10000000 instead of the 128 KB main SRAM. CCM is reachable only by the CPU (not by DMA), which is
- * fine for tables the control loop reads. Objects keep C semantics: initialisers are honoured (copied
- * from flash at boot, zero-initialised objects cost their size in flash too). On POSIX it is empty.
+ * MFLC_CCM marks a large object (Q tables, buffers) for the STM32F405's 64 KB core-coupled RAM at
+ * 0x10000000 (CPU-only, not DMA: fine for tables the control loop reads). QEMU 7.2 has no CCM, so the
+ * universal image (the default) links these objects into the 128 KB SRAM; a board-only build with
+ * -DMFLC_STM32_CCM=ON puts them in CCM, for 192 KB in all. Objects keep C semantics: initialisers are
+ * honoured (copied from flash at boot; zero-initialised objects cost their size in flash too).
+ * On POSIX the macro is empty.
  */
 #ifndef MFLC_PORT_ATTR_H
 #define MFLC_PORT_ATTR_H

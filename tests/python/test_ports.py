@@ -26,6 +26,7 @@ from hil_sim.firmware_proc import NativeFirmware, QemuFirmware, native_build_dir
 BOARD_POSIX = 1
 BOARD_STM32F405 = 2
 EXIT_HARDFAULT = 101
+MEMORY_CHECKSUM = 0x12345678 ^ 0x9ABCDEF0 ^ 0x00C0FFEE  # selftest.c: .data and MFLC_CCM initialisers
 
 
 def _need(path: Path, what: str) -> Path:
@@ -96,6 +97,7 @@ def test_native_link_round_trips(native_bin, link):
         _check_echo_all_bytes(fw)
         fw.write(b"x")
         assert fw.read(1) == b"?"
+        assert _u32(fw, b"C") == MEMORY_CHECKSUM
         fw.write(b"Q\x07")
         assert fw.wait(5.0) == 7
 
@@ -149,6 +151,7 @@ def test_qemu_link_round_trips_and_exit_code(qemu_image):
         fw.write(b"B")
         assert fw.read(1) == bytes([BOARD_STM32F405])
         _check_echo_all_bytes(fw)
+        assert _u32(fw, b"C") == MEMORY_CHECKSUM, "start-up did not copy .data/.ccmram"
         fw.write(b"Q\x2a")
         assert fw.wait(10.0) == 42
 
