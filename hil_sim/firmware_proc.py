@@ -94,6 +94,12 @@ def _taskset_prefix(cpu: int | None) -> list[str]:
     return [exe, "-c", str(cpu)]
 
 
+def _free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 class FirmwareProcess:
     """Common part: a child process plus a byte link read and written through file descriptors."""
 
@@ -107,6 +113,7 @@ class FirmwareProcess:
         self._stderr_thread: threading.Thread | None = None
         self._tmpdir: tempfile.TemporaryDirectory | None = None
         self._eof = False
+        self.url: str | None = None  # where an outside client connects (pyserial URL or device path)
 
     # ---- process ----
     @property
@@ -145,6 +152,19 @@ class FirmwareProcess:
         with self._stderr_cond:
             self._stderr_cond.notify_all()
 
+    def _wait_stderr_line_containing(self, text: str, timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        with self._stderr_cond:
+            while True:
+                for line in self._stderr_lines:
+                    if text in line:
+                        return line
+                left = deadline - time.monotonic()
+                if left <= 0 or (self.proc is not None and self.proc.poll() is not None):
+                    raise FirmwareError(f"firmware process did not report '{text}'; exit status "
+                                        f"{self.returncode}; stderr: {''.join(self._stderr_lines)!r}")
+                self._stderr_cond.wait(min(left, 0.05))
+
     def _wait_stderr_line(self, prefix: str, timeout: float) -> str:
         """Wait for a stderr line starting with prefix; returns the rest of the line."""
         deadline = time.monotonic() + timeout
@@ -165,8 +185,13 @@ class FirmwareProcess:
         """File descriptor to read the link from (for select/selectors)."""
         return self._rfd
 
+    def _need_link(self) -> None:
+        if self._rfd < 0:
+            raise FirmwareError(f"not connected (connect=False): open {self.url} instead")
+
     def read(self, n: int, timeout: float | None = 1.0) -> bytes:
         """Read up to n bytes; returns early only on timeout (seconds, None = forever) or end of file."""
+        self._need_link()
         out = bytearray()
         deadline = None if timeout is None else time.monotonic() + timeout
         while len(out) < n and not self._eof:
@@ -186,6 +211,7 @@ class FirmwareProcess:
 
     def write(self, data: bytes) -> None:
         """Send all of data on the link."""
+        self._need_link()
         view = memoryview(data)
         while view:
             n = os.write(self._wfd, view)
@@ -248,15 +274,21 @@ class NativeFirmware(FirmwareProcess):
     link: "pipe" (stdin/stdout, default), "socketpair" (--link fd:N,N), "unix" (the helper listens, the
     firmware connects), "pty" (the firmware creates it; the helper opens the slave in raw mode) or
     "tcp" (the firmware listens on an ephemeral loopback port, the helper connects with TCP_NODELAY).
+
+    connect=False (pty and tcp only) starts the firmware but leaves the link to another client: ``url``
+    is then the pty device path or ``socket://127.0.0.1:<port>``, both pyserial URLs.
     """
 
     LINKS = ("pipe", "socketpair", "unix", "pty", "tcp")
 
     def __init__(self, binary: str | os.PathLike | None = None, link: str = "pipe", args: tuple[str, ...] = (),
-                 pin_cpu: int | None = None, start_timeout: float = 5.0, env: dict | None = None) -> None:
+                 pin_cpu: int | None = None, start_timeout: float = 5.0, env: dict | None = None,
+                 connect: bool = True) -> None:
         super().__init__()
         if link not in self.LINKS:
             raise ValueError(f"link must be one of {self.LINKS}, not {link!r}")
+        if not connect and link not in ("pty", "tcp"):
+            raise ValueError("connect=False needs link='pty' or link='tcp'")
         self.binary = Path(binary) if binary is not None else native_build_dir() / "mflc_fw"
         if not self.binary.exists():
             raise FirmwareError(f"native firmware not built: {self.binary}")
@@ -294,13 +326,18 @@ class NativeFirmware(FirmwareProcess):
                 self._rfd = self._wfd = conn.fileno()
             elif link == "pty":
                 self._start([*exe, "--link", "pty", *args], stdin=subprocess.DEVNULL, env=env)
-                self.pty_path = self._wait_stderr_line("PTY ", start_timeout)
+                self.pty_path = self.url = self._wait_stderr_line("PTY ", start_timeout)
+                if not connect:
+                    return
                 fd = os.open(self.pty_path, os.O_RDWR | os.O_NOCTTY)
                 tty.setraw(fd, termios.TCSANOW)
                 self._rfd = self._wfd = fd
             elif link == "tcp":
                 self._start([*exe, "--link", "tcp-listen:127.0.0.1:0", *args], stdin=subprocess.DEVNULL, env=env)
                 self.tcp_port = int(self._wait_stderr_line("TCP ", start_timeout))
+                self.url = f"socket://127.0.0.1:{self.tcp_port}"
+                if not connect:
+                    return
                 conn = socket.create_connection(("127.0.0.1", self.tcp_port), timeout=start_timeout)
                 conn.settimeout(None)
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -320,12 +357,19 @@ class QemuFirmware(FirmwareProcess):
     with that status. The constructor returns once QEMU has accepted the link connection; the guest
     starts only then (wait=on), but bytes sent before it has enabled USART1 are dropped by QEMU, so wait
     for something from the firmware (a banner or a handshake reply) before relying on the link.
+
+    link="tcp" puts USART1 on a loopback TCP port instead (``nodelay=on``; ``url`` is
+    ``socket://127.0.0.1:<port>``); with connect=False the helper does not connect, so another client
+    (the host CLI, pyserial) can, and the guest starts when it does.
     """
 
     def __init__(self, image: str | os.PathLike | None = None, icount: str | None = DEFAULT_ICOUNT,
                  machine: str = "netduinoplus2", extra_args: tuple[str, ...] = (), pin_cpu: int | None = None,
-                 qemu: str | None = None, start_timeout: float = 10.0) -> None:
+                 qemu: str | None = None, start_timeout: float = 10.0, link: str = "unix",
+                 connect: bool = True) -> None:
         super().__init__()
+        if link not in ("unix", "tcp"):
+            raise ValueError(f"link must be 'unix' or 'tcp', not {link!r}")
         self.image = Path(image) if image is not None else stm32_build_dir() / "mflc_fw.elf"
         if not self.image.exists():
             raise FirmwareError(f"STM32F405 image not built: {self.image}")
@@ -334,9 +378,16 @@ class QemuFirmware(FirmwareProcess):
             raise FirmwareError(f"{exe} not found")
         self._tmpdir = tempfile.TemporaryDirectory(prefix="mflc-qemu-")
         self.socket_path = os.path.join(self._tmpdir.name, "uart.sock")
+        if link == "tcp":
+            self.tcp_port = _free_tcp_port()
+            chardev = f"socket,id=s0,host=127.0.0.1,port={self.tcp_port},server=on,wait=on,nodelay=on"
+            self.url = f"socket://127.0.0.1:{self.tcp_port}"
+        else:
+            chardev = f"socket,id=s0,path={self.socket_path},server=on,wait=on"
+            self.url = self.socket_path
         argv = [*_taskset_prefix(_pin_from_env(pin_cpu)), exe, "-M", machine, "-nographic", "-monitor", "none",
                 "-kernel", str(self.image),
-                "-chardev", f"socket,id=s0,path={self.socket_path},server=on,wait=on",
+                "-chardev", chardev,
                 "-serial", "chardev:s0",
                 "-semihosting-config", "enable=on,target=native"]
         if icount:
@@ -345,18 +396,18 @@ class QemuFirmware(FirmwareProcess):
         self.argv = argv
         try:
             self._start(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
-            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            deadline = time.monotonic() + start_timeout
-            while True:
-                try:
-                    sock.connect(self.socket_path)
-                    break
-                except (FileNotFoundError, ConnectionRefusedError):
-                    if self.proc.poll() is not None:
-                        raise FirmwareError(f"qemu exited with {self.proc.returncode}: {self.stderr_text}")
-                    if time.monotonic() > deadline:
-                        raise FirmwareError(f"qemu did not open {self.socket_path}: {self.stderr_text}")
-                    time.sleep(0.005)
+            # QEMU prints "... QEMU waiting for connection on: ..." once its server socket listens
+            self._wait_stderr_line_containing("waiting for connection", start_timeout)
+            if not connect:
+                return
+            if link == "tcp":
+                sock = socket.create_connection(("127.0.0.1", self.tcp_port), timeout=start_timeout)
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            else:
+                sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                sock.settimeout(start_timeout)
+                sock.connect(self.socket_path)
+            sock.settimeout(None)
             self._keep = [sock]
             self._rfd = self._wfd = sock.fileno()
         except BaseException:

@@ -219,3 +219,48 @@ def test_measure_echo_round_trips(native_bin, qemu_image, capsys):
               else "\n1-byte echo round trips/s (unpinned):")
         for name, rate in rows:
             print(f"  {name:28s} {rate:10.0f}")
+
+
+# ---------------------------------------------------------------- outside clients (pyserial URLs, as the host uses)
+def _pyserial_round_trip(url: str, board: int) -> None:
+    """Open the link as the host does. pyserial discards pending input when it opens a port (so the banner
+    may be gone) and QEMU drops bytes sent before USART1 is on: poll with 'B' until the firmware answers."""
+    serial = pytest.importorskip("serial")
+    port = serial.serial_for_url(url, timeout=0.1)
+    try:
+        deadline = time.monotonic() + 10.0
+        seen = b""
+        while bytes([board]) not in seen:
+            assert time.monotonic() < deadline, f"no answer on {url}: {seen!r}"
+            port.write(b"B")
+            seen += port.read(8)
+        time.sleep(0.2)
+        port.reset_input_buffer()
+        port.timeout = 10.0
+        port.write(b"Ez")
+        assert port.read(1) == b"z"
+    finally:
+        port.close()
+
+
+@pytest.mark.native
+@pytest.mark.parametrize("link", ["pty", "tcp"])
+def test_native_outside_client(native_bin, link):
+    with NativeFirmware(native_bin, link=link, connect=False) as fw:
+        _pyserial_round_trip(fw.url, BOARD_POSIX)
+
+
+@pytest.mark.qemu
+def test_qemu_tcp_outside_client(qemu_image):
+    with QemuFirmware(qemu_image, link="tcp", connect=False) as fw:
+        assert fw.url.startswith("socket://127.0.0.1:")
+        _pyserial_round_trip(fw.url, BOARD_STM32F405)
+
+
+@pytest.mark.qemu
+def test_qemu_tcp_link(qemu_image):
+    with QemuFirmware(qemu_image, link="tcp") as fw:
+        _ready(fw)
+        _check_echo_all_bytes(fw)
+        fw.write(b"Q\x03")
+        assert fw.wait(10.0) == 3
