@@ -56,8 +56,8 @@
  */
 
 /* Reception chunk size in bytes (protocol table-chunk payload). */
-#define QTABLE_CHUNK_BYTES 256u
-/* Largest image in chunks the receiver can track (bitmap in the store): 512 * 256 = 128 KiB. */
+#define QTABLE_CHUNK_BYTES 512u
+/* Largest image in chunks the receiver can track (bitmap in the store): 512 * 512 = 256 KiB. */
 #ifndef QTABLE_MAX_CHUNKS
 #define QTABLE_MAX_CHUNKS 512u
 #endif

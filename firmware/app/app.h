@@ -1,0 +1,103 @@
+/* app.h - the firmware application: link dispatch, handshake, tables, parameters, 100 Hz / lockstep ticks.
+ *
+ * The app is an instance struct (app_t) so tests can run several; the ports call app_run(), which owns one
+ * static instance and never returns. Everything the app does per received byte or per tick is bounded:
+ * no heap, no floating point, no blocking except port_link_write().
+ *
+ * Tables per design (table ids, shapes and the raw experience fields are documented in firmware/app/README.md):
+ *   D1_SWINGUP  table 0: Q(x, omega; dx), dense, 11 x 15 states x 9 actions by default (Table 2.4).
+ */
+#ifndef MFLC_APP_H
+#define MFLC_APP_H
+
+#include <stdbool.h>
+#include <stdint.h>
+
+#include "control.h"
+#include "discretise.h"
+#include "failsafe.h"
+#include "frame.h"
+#include "mflc_msgs.h"
+#include "policy.h"
+#include "qtable.h"
+
+#define APP_MAX_TABLES 3u
+/* Bytes per table slot (two slots per table): holds the D1 table (2,970 B) dense, or a sparse table of
+ * 16384 / 28 = 585 records of 11 actions (the drone of D2). */
+#define APP_SLOT_BYTES 16384u
+
+/* Experience event bits (EXPERIENCE.events). */
+#define APP_EV_SUCCESS 0x01u      /* entered the inverted section (D1) / reached the goal */
+#define APP_EV_CART 0x02u         /* direct constraint encounter (cart interval) */
+#define APP_EV_TIP 0x04u          /* indirect constraint (pendulum tip area), reported by the host */
+#define APP_EV_RANGE 0x08u        /* state outside the learning range */
+#define APP_EV_COLLISION 0x10u    /* obstacle collision */
+#define APP_EV_END 0x20u          /* terminal record: no next action */
+#define APP_EV_RENEWALS 0x40u     /* swing ended by the renewal limit without capture */
+
+/* Text event codes (TEXT.code). */
+enum app_event {
+    APP_EVT_BOOT = 1,
+    APP_EVT_FAILSAFE_ENTERED = 2,
+    APP_EVT_FAILSAFE_RELEASED = 3,
+    APP_EVT_GUARD = 4,
+    APP_EVT_TABLE_SWAPPED = 5,
+    APP_EVT_OVERRUN = 6,
+    APP_EVT_VERSION_MISMATCH = 7,
+};
+
+/* One firmware instance. */
+typedef struct {
+    mflc_deframer_t rx;
+    mflc_msg_t in;               /* message being handled */
+    mflc_msg_t out;              /* message being sent */
+    uint8_t tx[MFLC_FRAME_MAX_ENCODED];
+    int32_t params[MFLC_PARAM_COUNT];
+    bool paired;                 /* a HELLO with our version and schema was received */
+    uint8_t mode;                /* enum mflc_mode requested by the host */
+    uint32_t tick;               /* ticks run */
+    uint32_t episode;
+    uint32_t decisions;
+    uint32_t failsafes;
+    uint16_t last_hil_tick;
+    bool have_sensors;           /* a HIL frame was received (free-run uses the latest) */
+    mflc_hil_cart_t cart_in;     /* latest cart sensor frame */
+    bool configured;             /* stores and controllers built from the parameters */
+
+    /* tables */
+    qtable_store_t store[APP_MAX_TABLES];
+    uint8_t n_tables;
+    uint8_t table_error[APP_MAX_TABLES];
+
+    /* recognition and policy */
+    disc_axis_t axes[3];         /* D1: x, omega (state), dx (action) */
+    uint32_t n_states, n_actions;
+    uint32_t disc_hash;
+    policy_t policy;
+
+    /* D1 */
+    d1_ctrl_t d1;
+    uint8_t d1_prev_section;
+    bool have_prev;              /* a decision of this episode awaits its experience record */
+    uint32_t prev_state;
+    uint16_t prev_action;
+    int32_t peak_q16;            /* largest |pi - |theta|| since the previous decision [rad] */
+    uint16_t renewals;
+    bool in_constraint;          /* inside a constraint area (report an encounter once) */
+
+    failsafe_t fs;
+} app_t;
+
+/* Initialise an instance with the schema's default parameters (IDLE, unpaired). */
+void app_init(app_t *a);
+
+/* Feed received link bytes: frames are decoded and handled, replies written through port_link_write(). */
+void app_feed(app_t *a, const uint8_t *bytes, size_t len);
+
+/* Called from the main loop when the port's 100 Hz timer fired (free-running mode ticks here). */
+void app_timer_tick(app_t *a);
+
+/* The firmware's main loop; never returns. */
+void app_run(void);
+
+#endif /* MFLC_APP_H */
