@@ -171,6 +171,10 @@ static void test_bad_tables_never_active(void)
     d = good; d.version = 4;        CHECK_EQ(qtable_begin(&st, &d), MFLC_OK);
 }
 
+/* Chunks of the D1 image (2970 bytes) at the protocol's chunk size. */
+#define NCH ((IMG + QTABLE_CHUNK_BYTES - 1) / QTABLE_CHUNK_BYTES)
+#define LAST_OFF ((NCH - 1) * QTABLE_CHUNK_BYTES)
+
 static void test_chunk_bounds(void)
 {
     qtable_store_t st;
@@ -178,28 +182,32 @@ static void test_chunk_bounds(void)
     CHECK_EQ(qtable_init(&st, &c), MFLC_OK);
     qtable_desc_t d = make_dense(1, 0);
     CHECK_EQ(qtable_begin(&st, &d), MFLC_OK);
-    uint8_t buf[QTABLE_CHUNK_BYTES] = {0};
-    CHECK_EQ(qtable_write_chunk(&st, IMG, buf, 1), MFLC_ERR_RANGE);                   /* past the end */
-    CHECK_EQ(qtable_write_chunk(&st, 12 * QTABLE_CHUNK_BYTES, buf, 16), MFLC_ERR_RANGE); /* chunk 12 of 0..11 */
-    CHECK_EQ(qtable_write_chunk(&st, 0xFFFFFF00u, buf, QTABLE_CHUNK_BYTES), MFLC_ERR_RANGE);
+    static uint8_t buf[QTABLE_CHUNK_BYTES + 1];
+    CHECK_EQ(qtable_write_chunk(&st, IMG, buf, 1), MFLC_ERR_RANGE);                        /* past the end */
+    CHECK_EQ(qtable_write_chunk(&st, NCH * QTABLE_CHUNK_BYTES, buf, 16), MFLC_ERR_RANGE); /* one chunk past */
+    CHECK_EQ(qtable_write_chunk(&st, 0xFFFFFE00u, buf, QTABLE_CHUNK_BYTES), MFLC_ERR_RANGE);
     CHECK_EQ(qtable_write_chunk(&st, 10, buf, QTABLE_CHUNK_BYTES), MFLC_ERR_RANGE);    /* misaligned */
     CHECK_EQ(qtable_write_chunk(&st, 0, buf, QTABLE_CHUNK_BYTES - 1), MFLC_ERR_RANGE); /* short */
     CHECK_EQ(qtable_write_chunk(&st, 0, buf, QTABLE_CHUNK_BYTES + 1), MFLC_ERR_RANGE); /* long */
-    uint32_t last = 11 * QTABLE_CHUNK_BYTES;                                          /* 2816, 154 bytes */
-    CHECK_EQ(qtable_write_chunk(&st, last, buf, QTABLE_CHUNK_BYTES), MFLC_ERR_RANGE); /* last is short */
-    CHECK_EQ(qtable_write_chunk(&st, last, img + last, IMG - last), MFLC_OK);
+    CHECK(IMG - LAST_OFF < QTABLE_CHUNK_BYTES); /* the D1 image ends with a short chunk */
+    CHECK_EQ(qtable_write_chunk(&st, LAST_OFF, buf, QTABLE_CHUNK_BYTES), MFLC_ERR_RANGE); /* last is short */
+    const uint8_t *tail = img + LAST_OFF;
+    int rc_last = qtable_write_chunk(&st, LAST_OFF, tail, IMG - LAST_OFF);
+    CHECK_EQ(rc_last, MFLC_OK);
     CHECK_EQ(qtable_write_chunk(&st, 0, NULL, QTABLE_CHUNK_BYTES), MFLC_ERR_ARG);
-    /* a table larger than a slot or than the chunk bitmap can never begin */
-    static _Alignas(4) int16_t big_a[300 * 64], big_b[300 * 64];
-    qtable_config_t cb = {1, QTABLE_KIND_DENSE, 12, 300, 64, 0, 0, {big_a, big_b}, sizeof big_a};
-    CHECK_EQ(qtable_init(&st, &cb), MFLC_OK);
-    qtable_desc_t db = {1, QTABLE_KIND_DENSE, 12, 300, 64, 0, 0, 0, 1, 0};
-    CHECK_EQ(qtable_begin(&st, &db), MFLC_OK); /* 38400 bytes = 150 chunks <= 512 */
-    static _Alignas(4) int16_t huge_a[1100 * 64], huge_b[1100 * 64];
-    qtable_config_t ch = {1, QTABLE_KIND_DENSE, 12, 1100, 64, 0, 0, {huge_a, huge_b}, sizeof huge_a};
+    /* an image beyond QTABLE_MAX_CHUNKS chunks can never begin, even if a slot could hold it */
+    enum { HS = (QTABLE_MAX_CHUNKS * QTABLE_CHUNK_BYTES) / 128 + 1, HA = 64 }; /* 2 HS HA bytes > limit */
+    static _Alignas(4) int16_t huge_a[HS * HA], huge_b[HS * HA];
+    qtable_config_t ch = {1, QTABLE_KIND_DENSE, 12, HS, HA, 0, 0, {huge_a, huge_b}, sizeof huge_a};
     CHECK_EQ(qtable_init(&st, &ch), MFLC_OK);
-    qtable_desc_t dh = {1, QTABLE_KIND_DENSE, 12, 1100, 64, 0, 0, 0, 1, 0};
-    CHECK_EQ(qtable_begin(&st, &dh), MFLC_ERR_NOSPACE); /* 140800 bytes = 550 chunks > QTABLE_MAX_CHUNKS */
+    qtable_desc_t dh = {1, QTABLE_KIND_DENSE, 12, HS, HA, 0, 0, 0, 1, 0};
+    CHECK_EQ(qtable_begin(&st, &dh), MFLC_ERR_NOSPACE);
+    /* and one larger than the slot cannot either */
+    ch.n_states = 10;
+    ch.slot_bytes = 10 * HA * 2;
+    CHECK_EQ(qtable_init(&st, &ch), MFLC_OK);
+    dh.n_states = 10;
+    CHECK_EQ(qtable_begin(&st, &dh), MFLC_OK);
 }
 
 /* A half-received table: commit refused, the missing bitmap names exactly the absent chunks. */
@@ -210,22 +218,32 @@ static void test_half_received(void)
     CHECK_EQ(qtable_init(&st, &c), MFLC_OK);
     qtable_desc_t d = make_dense(1, 0);
     CHECK_EQ(qtable_begin(&st, &d), MFLC_OK);
-    const uint32_t sent[3] = {0, 2, 11};
-    for (int i = 0; i < 3; i++) {
-        uint32_t off = sent[i] * QTABLE_CHUNK_BYTES;
+    CHECK(NCH >= 4);
+    bool sent[NCH] = {false};
+    sent[0] = sent[2] = sent[NCH - 1] = true;
+    for (uint32_t i = 0; i < NCH; i++) {
+        if (!sent[i]) continue;
+        uint32_t off = i * QTABLE_CHUNK_BYTES;
         uint32_t len = IMG - off < QTABLE_CHUNK_BYTES ? IMG - off : QTABLE_CHUNK_BYTES;
         CHECK_EQ(qtable_write_chunk(&st, off, img + off, len), MFLC_OK);
     }
     CHECK_EQ(qtable_write_chunk(&st, 0, img, QTABLE_CHUNK_BYTES), MFLC_OK); /* repeats are fine */
-    uint8_t bm[4] = {0xAA, 0xAA, 0xAA, 0xAA};
+    uint8_t bm[(NCH + 7) / 8 + 1];
+    memset(bm, 0xAA, sizeof bm);
     uint32_t n_chunks = 0, n_missing = 0;
-    CHECK_EQ(qtable_missing(&st, bm, 1, &n_chunks, &n_missing), MFLC_ERR_NOSPACE); /* 12 chunks need 2 bytes */
+    CHECK_EQ(qtable_missing(&st, bm, (NCH + 7) / 8 - 1, &n_chunks, &n_missing), MFLC_ERR_NOSPACE);
     CHECK_EQ(qtable_missing(&st, bm, sizeof bm, &n_chunks, &n_missing), MFLC_OK);
-    CHECK_EQ(n_chunks, 12);
-    CHECK_EQ(n_missing, 9);
-    CHECK_EQ(bm[0], 0xFA); /* chunks 1, 3..7 missing: bits 1,3,4,5,6,7 */
-    CHECK_EQ(bm[1], 0x07); /* chunks 8, 9, 10 missing; 11 received */
-    CHECK_EQ(bm[2], 0xAA); /* untouched beyond ceil(12/8) bytes */
+    CHECK_EQ(n_chunks, NCH);
+    CHECK_EQ(n_missing, NCH - 3);
+    unsigned wrong = 0;
+    for (uint32_t i = 0; i < NCH; i++) {
+        bool missing = (bm[i / 8] >> (i % 8)) & 1u;
+        wrong += missing == sent[i];
+    }
+    CHECK_EQ(wrong, 0);
+    CHECK_EQ(bm[0] & 0x05u, 0);  /* chunks 0 and 2 received: bits 0 and 2 clear, LSB first */
+    CHECK_EQ(bm[0] & 0x02u, 2);  /* chunk 1 missing */
+    CHECK_EQ(bm[sizeof bm - 1], 0xAA); /* untouched beyond ceil(n_chunks / 8) bytes */
     CHECK_EQ(qtable_commit(&st), MFLC_ERR_STATE);
     CHECK_EQ(qtable_rx_state(&st), QTABLE_RX_RECEIVING); /* the host may fill the gaps */
     CHECK(!qtable_tick_boundary(&st));
@@ -366,7 +384,7 @@ static void test_sparse_transfer(void)
     CHECK_EQ(qtable_init(&st, &c), MFLC_OK);
     const uint32_t keys[20] = {1, 5, 9, 100, 101, 102, 500, 900, 1000, 1200, 2000, 3000, 4000, 5000, 6000, 7000, 8000,
                                9000, 14000, 14640};
-    uint32_t bytes = make_sparse_image(simg, keys, 20); /* 560 bytes = 3 chunks */
+    uint32_t bytes = make_sparse_image(simg, keys, 20); /* 560 bytes */
     qtable_desc_t d = {2, QTABLE_KIND_SPARSE, 12, SNS, SNA, -5, 20, 0xABCDu, 1, crc32_compute(simg, bytes)};
     CHECK_EQ(qtable_begin(&st, &d), MFLC_OK);
     CHECK_EQ(send_all(&st, simg, bytes), MFLC_OK);
