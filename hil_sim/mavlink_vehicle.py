@@ -233,13 +233,15 @@ class MavlinkVehicle:
     signing_key: optional 32-byte MAVLink 2 signing key: outgoing frames are signed and unsigned
         incoming frames rejected (``allow_unsigned`` to accept them anyway).
     start_on_ground: reset the plant landed at the origin (default) instead of leaving its state.
+    streams: send the telemetry streams (default); False sends only the 1 Hz heartbeat and answers,
+        for a lockstep driver running far faster than real time that reads :meth:`pose` instead.
     """
 
     def __init__(self, plant: Quadrotor | None = None,
                  connection: str | Sequence[str] = "udpout:127.0.0.1:14540", system_id: int = 1,
                  component_id: int = 1, *, home: tuple[float, float, float] = DEFAULT_HOME,
                  signing_key: bytes | None = None, allow_unsigned: bool = False,
-                 start_on_ground: bool = True) -> None:
+                 start_on_ground: bool = True, streams: bool = True) -> None:
         if not (1 <= system_id <= 255 and 1 <= component_id <= 255):
             raise ConfigError("system_id and component_id must be 1..255")
         self.plant = plant if plant is not None else Quadrotor(bounds_m=math.inf)
@@ -265,7 +267,7 @@ class MavlinkVehicle:
         self._apply_params()
         self._param_queue: list[tuple[_Link, int]] = []
         # streams
-        self._intervals = dict(_DEFAULT_STREAMS)
+        self._intervals = dict(_DEFAULT_STREAMS) if streams else {M.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
         self._next_due = {mid: 0.0 for mid in self._intervals}
         # state
         self.armed = False
@@ -282,6 +284,7 @@ class MavlinkVehicle:
         self._landed_since = self.plant.time_s
         self._flown_since_arm = False
         self._xy_speed_max: float | None = None
+        self._announced: tuple[Any, ...] = (self.armed, self.mode, self._landed_state())
         self.statustexts: list[tuple[int, str]] = []  # (severity, text) sent, for tests and logs
         self.overruns = 0  # real-time ticks that could not keep up
 
@@ -415,6 +418,11 @@ class MavlinkVehicle:
             self._sp = {"kind": "attitude", "att": (roll, pitch, yaw), "rates": None, "thrust": thrust,
                         "alt": self.plant.altitude_m if prev_alt is None else prev_alt}
             self._sp_time = self.plant.time_s
+
+    def set_message_interval(self, msg_id: int, interval_s: float | None) -> None:
+        """Stream ``msg_id`` every ``interval_s`` seconds of simulation time; None stops it."""
+        with self._lock:
+            self._cmd_set_interval(float(msg_id), -1.0 if interval_s is None else float(interval_s) * 1e6)
 
     def get_param(self, name: str) -> float | int:
         with self._lock:
@@ -864,6 +872,15 @@ class MavlinkVehicle:
     # ----------------------------------------------------------------------------------- outbound
     def _send_streams(self) -> None:
         now = self.plant.time_s
+        # state changes are announced at once (PX4 waits for the next 1 Hz heartbeat; clients then
+        # see mode, arming and landing changes up to a second late)
+        state = (self.armed, self.mode, self._landed_state())
+        if state != self._announced:
+            if state[:2] != self._announced[:2] and M.MAVLINK_MSG_ID_HEARTBEAT in self._intervals:
+                self._next_due[M.MAVLINK_MSG_ID_HEARTBEAT] = now
+            if state[2] != self._announced[2] and M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE in self._intervals:
+                self._next_due[M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE] = now
+            self._announced = state
         for mid, iv in list(self._intervals.items()):
             if now + 1e-9 >= self._next_due.get(mid, 0.0):
                 self._next_due[mid] = max(self._next_due.get(mid, 0.0) + iv, now + 0.5 * iv)

@@ -208,9 +208,8 @@ class _Client:
 @pytest.fixture
 def lockstep():
     port = free_udp_port()
-    client_conn_port = port
     vehicle = MavlinkVehicle(connection=f"udpout:127.0.0.1:{port}")
-    client = _Client(vehicle, client_conn_port)
+    client = _Client(vehicle, port)
     try:
         client.wait("HEARTBEAT")  # the vehicle's first heartbeat also gives the client its address
         yield vehicle, client
@@ -293,7 +292,7 @@ def test_offboard_needs_setpoints_and_falls_back_to_hold(lockstep):
     assert vehicle.pose().attitude[1] == pytest.approx(-0.1, abs=0.01)
     assert vehicle.pose().velocity_ned[0] > 0.5
     # stop streaming: after COM_OF_LOSS_T = 0.5 s of simulated time the vehicle holds and says so
-    client.pump(45)
+    client.pump(40)
     assert vehicle.mode is FlightMode.OFFBOARD
     text = client.wait("STATUSTEXT", lambda m: "offboard" in m.text.lower(), steps=20)
     assert vehicle.mode is FlightMode.HOLD and text.severity == mavlink2.MAV_SEVERITY_WARNING
@@ -335,7 +334,7 @@ def test_cli_runs_the_vehicle_alone():
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "host"),
                                                        os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen([sys.executable, "-m", "hil_sim.mavlink_vehicle", "--out",
-                             f"udpout:127.0.0.1:{port}", "--duration", "4"], cwd=REPO, env=env,
+                             f"udpout:127.0.0.1:{port}", "--duration", "2"], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=20)
@@ -346,3 +345,54 @@ def test_cli_runs_the_vehicle_alone():
             proc.kill()
             proc.wait(timeout=5)
         conn.close()
+
+
+def test_offboard_position_setpoint_and_return_to_launch():
+    v = MavlinkVehicle(connection=f"udpout:127.0.0.1:{free_udp_port()}", streams=False)
+    try:
+        v.arm()
+        v.takeoff(1.5)
+        for _ in range(400):
+            v.step()
+        assert v.mode is FlightMode.HOLD
+        mask = 0b110111111000  # position only
+        sp = mavlink2.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, mavlink2.MAV_FRAME_LOCAL_NED, mask, 3.0, -2.0, -1.5, 0, 0, 0, 0, 0, 0, 0, 0)
+        v.handle_message(sp)
+        assert v.set_mode("offboard") == mavlink2.MAV_RESULT_ACCEPTED
+        for _ in range(1000):
+            v.handle_message(sp)
+            pose = v.step()
+        assert pose.position_ned == pytest.approx((3.0, -2.0, -1.5), abs=0.1)
+        assert v.set_mode("rtl") == mavlink2.MAV_RESULT_ACCEPTED
+        for _ in range(3000):
+            pose = v.step()
+            if not pose.armed:
+                break
+        assert pose.on_ground and not pose.armed
+        assert math.hypot(*pose.position_ned[:2]) < 0.35
+    finally:
+        v.close()
+
+
+def test_signing_rejects_unsigned_commands():
+    key = bytes(range(32))
+    port = free_udp_port()
+    vehicle = MavlinkVehicle(connection=f"udpout:127.0.0.1:{port}", signing_key=key)
+    client = _Client(vehicle, port)
+    try:
+        hb = client.wait("HEARTBEAT")
+        assert client.raw[-1][2] & 0x01  # incompat flag: signed
+        client.mav.command_long_send(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, *([math.nan] * 6))
+        client.pump(30)
+        assert not vehicle.armed and not [m for m in client.inbox if m.get_type() == "COMMAND_ACK"]
+        client.mav.signing.secret_key = key
+        client.mav.signing.sign_outgoing = True
+        client.mav.signing.link_id = 3
+        client.mav.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+        client.mav.command_long_send(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, *([math.nan] * 6))
+        assert client.wait("COMMAND_ACK").result == mavlink2.MAV_RESULT_ACCEPTED
+        assert vehicle.armed and hb is not None
+    finally:
+        client.close()
+        vehicle.close()
