@@ -86,6 +86,7 @@ class D1Config:
     init_attenuation_v_s_per_rad: float
     init_attenuation_v: float
     init_transport_speed_m_s: float
+    init_release_x_m: float
     init_done_x_m: float
     init_done_xdot_m_s: float
     init_done_swing_rad: float
@@ -97,6 +98,7 @@ class D1Config:
     learning_policy: str
     eval_policy: str
     roulette_floor: float
+    roulette_power: int
     epsilon: float
     # initial knowledge
     initial_knowledge: str
@@ -118,6 +120,7 @@ class D1Config:
     success_hold_s: float
     total_time_s: float
     learning_trials: int
+    learning_time_s: float  #: continuous mode: the learning policy also ends after this much time (0 = no cap)
     downward_renewal_limit: int
     init_time_limit_s: float
     initial_state: tuple[float, float, float, float]
@@ -329,7 +332,7 @@ class D1Learner:
         if policy == "greedy":
             return rules.greedy(row)
         if policy == "roulette":
-            return rules.roulette(row, self.rng, self.cfg.roulette_floor)
+            return rules.roulette(row, self.rng, self.cfg.roulette_floor, self.cfg.roulette_power)
         return rules.epsilon_greedy(row, self.cfg.epsilon, self.rng)
 
     def update(self, s: int, a: int, reward: float, s_next: int | None) -> float:
@@ -354,7 +357,8 @@ class TrialResult:
     duration_s: float
     renewals: int
     x_target_final: float
-    violations: int  #: constraint encounters in this trial (any section)
+    violations: int  #: constraint encounters in the swing and inverted sections (the learned control)
+    init_violations: int = 0  #: constraint encounters in the initialisation section after this trial
     trace: list[tuple[float, float, float, float, float]] | None = None
 
 
@@ -480,8 +484,8 @@ class D1Runner:
     def initialise(self, x0: float) -> tuple[bool, int]:
         """Initialisation section; returns (completed within init_time_limit_s, new constraint encounters).
 
-        If the pendulum is still upright (after a success) the stabiliser first carries it to x0, its reference
-        moving at init_transport_speed_m_s, so the release and the fall happen at the start position; then
+        If the pendulum is still upright (after a success) the stabiliser first carries it to init_release_x_m, its
+        reference moving at init_transport_speed_m_s, so the release and the fall happen at a chosen place; then
         init_control() brings the cart to x0 while attenuating the swing.
         """
         cfg = self.cfg
@@ -491,12 +495,13 @@ class D1Runner:
         in_hit = constraint_hit(cfg, x, th) is not None  # an encounter already counted by the trial
         upright = abs(th) < cfg.fall_angle_rad
         x_ref = x
+        x_rel = cfg.init_release_x_m
         step_ref = cfg.init_transport_speed_m_s * cfg.dt_s
         for _ in range(n):
             if upright:
-                if abs(x_ref - x0) <= step_ref and abs(x - x0) < cfg.init_done_x_m:
+                if abs(x_ref - x_rel) <= step_ref and abs(x - x_rel) < cfg.init_done_x_m:
                     upright = False
-                x_ref += max(-step_ref, min(step_ref, x0 - x_ref))
+                x_ref += max(-step_ref, min(step_ref, x_rel - x_ref))
                 v = stabiliser(cfg, x_ref, x, xd, th, w)
             else:
                 if init_done(cfg, x0, x, xd, th, w):
@@ -541,8 +546,12 @@ class RunSummary:
         return float(np.mean([r.success for r in t])) if t else float("nan")
 
     def violations(self, policy: str | None = None) -> int:
-        """Constraint encounters (cart or tip) during trials of one policy."""
+        """Constraint encounters (cart or tip) in the swing/inverted sections of trials of one policy."""
         return sum(r.violations for r in self.trials if policy is None or r.policy == policy)
+
+    def init_violations_of(self, policy: str | None = None) -> int:
+        """Constraint encounters in the initialisation sections that followed trials of one policy."""
+        return sum(r.init_violations for r in self.trials if policy is None or r.policy == policy)
 
     def count(self, policy: str | None = None) -> int:
         return sum(1 for r in self.trials if policy is None or r.policy == policy)
@@ -574,13 +583,16 @@ def run_experiment(cfg: D1Config, plant: Plant, *, rng: np.random.Generator | No
     else:
         runner.reset_plant()
         k = 0
+        learning_done = False
         while runner.t < cfg.total_time_s and (max_trials is None or k < max_trials):
-            policy = cfg.learning_policy if k < cfg.learning_trials else cfg.eval_policy
+            if k >= cfg.learning_trials or (cfg.learning_time_s > 0 and runner.t >= cfg.learning_time_s):
+                learning_done = True
+            policy = cfg.eval_policy if learning_done else cfg.learning_policy
             remaining = cfg.total_time_s - runner.t
             res = runner.run_trial(policy, True, min(cfg.episode_time_limit_s, remaining),
                                    cfg.downward_renewal_limit, cfg.success_hold_s)
             done, hits = runner.initialise(x0)
-            res.violations += hits
+            res.init_violations = hits
             init_viol += hits
             if not done:
                 init_fail += 1

@@ -237,17 +237,24 @@ def epsilon_greedy(row: FloatArray, epsilon: float, rng: np.random.Generator) ->
 ROULETTE_FLOOR = 1e-3
 
 
-def roulette_weights(row: FloatArray, floor: float = ROULETTE_FLOOR) -> FloatArray:
-    """Roulette weights w_i = q_i - min(q) + floor (floor > 0: all weights positive, works for negative q)."""
+def roulette_weights(row: FloatArray, floor: float = ROULETTE_FLOOR, power: int = 1) -> FloatArray:
+    """Roulette weights w_i = (q_i - min(q) + floor) ** power.
+
+    floor > 0 keeps every weight positive (the worst action keeps a small probability) and makes the rule work
+    for negative values; power = 1 is the plain rule, power = 2 sharpens it (one integer multiply in fixed point).
+    """
     if floor <= 0.0:
         raise ValueError("roulette floor must be positive")
+    if power < 1:
+        raise ValueError("roulette power must be >= 1")
     r = np.asarray(row, dtype=np.float64)
-    return r - r.min() + floor
+    w = r - r.min() + floor
+    return w if power == 1 else w**power
 
 
-def roulette(row: FloatArray, rng: np.random.Generator, floor: float = ROULETTE_FLOOR) -> int:
+def roulette(row: FloatArray, rng: np.random.Generator, floor: float = ROULETTE_FLOOR, power: int = 1) -> int:
     """Roulette-wheel selection with probability w_i / sum(w) (w from roulette_weights), one uniform draw."""
-    w = roulette_weights(row, floor)
+    w = roulette_weights(row, floor, power)
     c = np.cumsum(w)
     u = rng.random() * c[-1]
     return int(min(np.searchsorted(c, u, side="right"), len(row) - 1))

@@ -1,0 +1,144 @@
+"""D1 float reference: rewards from raw quantities, recognition, control laws, loader validation, a short learning run."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mflc.errors import ConfigError
+from mflc.learning import d1
+from mflc.learning.experiment import load_d1
+
+ROOT = Path(__file__).resolve().parents[2]
+EXP = ROOT / "experiments"
+
+
+def _research():
+    spec = importlib.util.spec_from_file_location("d1_research", ROOT / "tools" / "d1_research.py")
+    mod = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def cfg() -> d1.D1Config:
+    return load_d1(EXP / "d1_subject2_p8m8.toml")
+
+
+def test_all_experiment_files_load():
+    names = sorted(p.name for p in EXP.glob("d1_*.toml"))
+    assert len(names) == 8
+    for n in names:
+        c = load_d1(EXP / n)
+        rec = d1.Recognition(c)
+        assert (rec.n_states, rec.n_actions) == (165, 9)  # Table 2.4: 11 x 15 states, 9 actions = 1485 entries
+
+
+def test_recognition_nearest_grid_point(cfg):
+    rec = d1.Recognition(cfg)
+    # x = 0.29 -> grid 0.2 (index 6); omega = -3.1 -> -4 (index 5)
+    assert rec.cluster(0.29, -3.1) == 6 * 15 + 5
+    # halfway rounds up: x = 0.1 -> 0.2, omega = 1.0 -> 2
+    assert rec.cluster(0.1, 1.0) == 6 * 15 + 8
+    # clipped to the grid
+    assert rec.cluster(-5.0, 99.0) == 0 * 15 + 14
+    np.testing.assert_allclose(rec.dx, [-0.2, -0.15, -0.1, -0.05, 0.0, 0.05, 0.1, 0.15, 0.2])
+
+
+def test_reward_table_2_1_on_hand_made_intervals(cfg):
+    r = cfg.reward_r
+    assert d1.d1_reward(cfg, d1.Interval(swing_max_rad=2.0, constraint=True), 1.0) == -r
+    assert d1.d1_reward(cfg, d1.Interval(swing_max_rad=3.0, over_speed=True), 1.0) == -r
+    assert d1.d1_reward(cfg, d1.Interval(swing_max_rad=3.0, captured=True), 1.0) == r
+    # increasing swing: +r * dtheta / pi with dtheta = 1.5 rad -> 0.4775
+    assert d1.d1_reward(cfg, d1.Interval(swing_max_rad=1.5), 1.0) == pytest.approx(r * 1.5 / math.pi)
+    # decreasing swing: 0
+    assert d1.d1_reward(cfg, d1.Interval(swing_max_rad=0.9), 1.0) == 0.0
+    # renewal limit reached (downward): the file's timeout reward
+    assert d1.d1_reward(cfg, d1.Interval(swing_max_rad=0.9, timeout=True), 1.0) == cfg.reward_timeout * r
+
+
+def test_geometry_thresholds_and_constraints():
+    c = load_d1(EXP / "d1_subject3_case3.toml")
+    assert d1.swing_angle(math.pi) == 0.0 and d1.swing_angle(0.0) == math.pi
+    assert d1.in_capture_region(c, 0.2, -1.0) and not d1.in_capture_region(c, 0.2, -5.0)
+    assert d1.is_over_speed(c, 0.1, 6.0) and not d1.is_over_speed(c, 1.0, 6.0)
+    assert d1.constraint_hit(c, 0.85, math.pi) == "cart"
+    # tip at x = 0 + 0.4 sin(0.4) = 0.156, height 0.4 cos(0.4) = 0.368: inside the top-middle box
+    assert d1.constraint_hit(c, 0.0, 0.4) == "tip"
+    assert d1.constraint_hit(c, 0.0, -0.4) is None  # the left-hand approach is free
+    assert d1.constraint_hit(c, 0.0, 0.0) is None  # upright at x = 0 is reachable
+    assert d1.bottom_crossing(3.1, -3.1) and not d1.bottom_crossing(0.1, -0.1)
+
+
+def test_control_laws_signs(cfg):
+    # swing PD pushes toward the target and saturates
+    assert d1.swing_pd(cfg, 0.2, 0.0, 0.0) == pytest.approx(cfg.swing_kp_v_per_m * 0.2)
+    assert d1.swing_pd(cfg, 5.0, 0.0, 0.0) == cfg.v_limit_v
+    # stabiliser: pole leaning to +x -> drive the cart to +x
+    assert d1.stabiliser(cfg, 0.0, 0.0, 0.0, 0.1, 0.0) > 0
+    # constructed knowledge pumps: best dx has the sign of omega (x = 0)
+    q = d1.constructed_knowledge(cfg)
+    rec = d1.Recognition(cfg)
+    assert rec.dx[int(np.argmax(q[rec.cluster(0.0, 6.0)]))] == pytest.approx(0.2)
+    assert rec.dx[int(np.argmax(q[rec.cluster(0.0, -6.0)]))] == pytest.approx(-0.2)
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    return p
+
+
+def test_loader_rejects_broken_files(tmp_path):
+    good = (EXP / "d1_subject2_p8m8.toml").read_text()
+    with pytest.raises(ConfigError, match=r"learning\.alpha"):
+        load_d1(_write(tmp_path, good.replace("alpha = 0.5", "alpha = 1.5")))
+    with pytest.raises(ConfigError, match=r"learning\.gamma: missing"):
+        load_d1(_write(tmp_path, good.replace("gamma = 0.3", "")))
+    with pytest.raises(ConfigError, match=r"recognition\.dx_axis"):
+        load_d1(_write(tmp_path, good.replace("dx_axis = [-0.2, 0.2, 0.05]", "dx_axis = [-0.2, 0.2, 0.07]")))
+    with pytest.raises(ConfigError, match=r"decision\.learning_policy"):
+        load_d1(_write(tmp_path, good.replace('learning_policy = "roulette"', 'learning_policy = "softmax"')))
+    with pytest.raises(ConfigError, match=r"constraints\.tip_boxes\[0\]"):
+        load_d1(_write(tmp_path, good.replace("tip_boxes = []", "tip_boxes = [[0.3, 0.1, 0.0, 0.5]]")))
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_d1(_write(tmp_path, good + "\n[[[broken"))
+    with pytest.raises(ConfigError, match="file not found"):
+        load_d1(tmp_path / "nope.toml")
+
+
+def test_short_learning_run_improves_p8m8():
+    """P8M8, constructed knowledge: roulette for 120 trials, then greedy; the greedy phase must beat the start."""
+    research = _research()
+    cfg = dataclasses.replace(load_d1(EXP / "d1_subject2_p8m8.toml"), total_time_s=2200.0, learning_time_s=1500.0)
+    res = d1.run_experiment(cfg, research.make_plant(cfg, "fast"))
+    first = res.rate(cfg.learning_policy, first=50)
+    greedy = res.rate(cfg.eval_policy)
+    assert res.count(cfg.eval_policy) >= 30
+    assert greedy >= 0.9 > first
+    assert greedy > first + 0.4
+    assert res.violations(cfg.eval_policy) <= 1
+    assert not np.array_equal(res.q_initial, res.q_final)  # eq. 2.2 changed the knowledge
+
+
+def test_fast_plant_matches_hil_plant():
+    research = _research()
+    cp = pytest.importorskip("hil_sim.plants.cart_pendulum")
+    cfg = load_d1(EXP / "d1_subject1_constructed.toml")
+    fast, real = research.make_plant(cfg, "fast"), research.make_plant(cfg, "hil")
+    assert isinstance(real, cp.CartPendulum)
+    st = [0.0, 0.0, math.pi - 0.3, 0.0]
+    fast.reset(options={"state": st})
+    real.reset(options={"state": st})
+    for k in range(300):
+        v = 20.0 * math.sin(0.06 * k)
+        a = fast.step(v)[0]
+        b = real.step(v)[0]
+    np.testing.assert_allclose(a, b, atol=1e-4)
