@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Builds the firmware: the native port with its C unit tests under ASan+UBSan (build/native), the same
+# native firmware without sanitizers for speed (build/native-release), and the STM32F405 image
+# (build/stm32), plus the libFuzzer target (build/fuzz) when clang is available.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+gen=()
+command -v ninja >/dev/null && gen=(-G Ninja)
+jobs=${MFLC_JOBS:-2}
+
+cmake -S firmware -B build/native "${gen[@]}" -DMFLC_PORT=posix -DMFLC_SANITIZE=ON >/dev/null
+cmake --build build/native -j "$jobs"
+
+cmake -S firmware -B build/native-release "${gen[@]}" -DMFLC_PORT=posix -DMFLC_BUILD_TESTS=OFF >/dev/null
+cmake --build build/native-release -j "$jobs"
+
+cmake -S firmware -B build/stm32 "${gen[@]}" -DCMAKE_TOOLCHAIN_FILE=firmware/cmake/arm-none-eabi.cmake \
+      -DMFLC_PORT=stm32f405 -DMFLC_FORBID_FLOAT=ON >/dev/null
+cmake --build build/stm32 -j "$jobs"
+
+if command -v clang >/dev/null; then
+  mkdir -p build/fuzz
+  clang -std=c11 -g -O1 -fsanitize=fuzzer,address,undefined -Ifirmware/core/proto \
+        tests/fuzz/fuzz_proto.c firmware/core/proto/frame.c firmware/core/proto/mflc_msgs.c -o build/fuzz/fuzz_proto
+fi
+echo "build: native (sanitized) in build/native, native release in build/native-release, STM32F405 image in build/stm32"

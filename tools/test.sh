@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# The whole test suite: builds, checks generated files, C unit tests (ASan+UBSan), the bounded fuzz run,
+# the no-float check, the PlatformIO configuration, and the Python suite (protocol, plants, firmware in
+# lockstep natively and in QEMU, MAVLink peers, learning). Run tools/setup.sh once before.
+#   MFLC_FUZZ_SECONDS   libFuzzer time budget (default 60)
+#   PYTEST_ARGS         extra pytest arguments (e.g. "-k protocol")
+set -euo pipefail
+cd "$(dirname "$0")/.."
+[ -x .venv/bin/python ] || { echo "test: run tools/setup.sh first" >&2; exit 2; }
+py=.venv/bin/python
+export MFLC_REQUIRE_BUILDS=1
+
+echo "== build"
+bash tools/build.sh
+
+echo "== generated files"
+$py tools/protogen.py --check
+$py tools/gen_vectors.py --check
+
+echo "== C unit tests (ASan + UBSan)"
+ctest --test-dir build/native --output-on-failure
+
+echo "== no floating point in the core and the image"
+bash tools/check_nofloat.sh
+
+echo "== fuzz (libFuzzer, bounded)"
+secs=${MFLC_FUZZ_SECONDS:-60}
+work=$(mktemp -d)
+cp -r tests/fuzz/corpus "$work/corpus"
+if build/fuzz/fuzz_proto -max_total_time="$secs" -max_len=1200 -print_final_stats=1 -artifact_prefix="$work/" \
+     "$work/corpus" >"$work/log" 2>&1; then
+  grep -E "stat::number_of_executed_units|Done [0-9]+ runs" "$work/log" | sed 's/^/fuzz: /'
+  echo "fuzz: 0 crashes in ${secs} s"
+else
+  tail -40 "$work/log"; echo "fuzz: CRASH (artifact in $work)"; exit 1
+fi
+rm -rf "$work"
+
+echo "== PlatformIO configuration (offline validation)"
+.venv/bin/pio project config -d firmware >/dev/null && echo "platformio.ini: valid"
+
+echo "== Python tests"
+# shellcheck disable=SC2086
+$py -m pytest -q ${PYTEST_ARGS:-}
