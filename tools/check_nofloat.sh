@@ -23,7 +23,7 @@ if [ $# -gt 0 ]; then srcs=("$@"); else srcs=(firmware/core/*.c); fi
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
 
-flags=(-std=c11 -mcpu=cortex-m4 -mthumb -O2 -ffreestanding -Wall -Wextra -Werror -Wshadow -Ifirmware/core -Ifirmware)
+flags=(-std=c11 -mcpu=cortex-m4 -mthumb -O2 -ffreestanding -Wall -Wextra -Werror -Wshadow -Wconversion -Ifirmware/core -Ifirmware)
 status=0
 for src in "${srcs[@]}"; do
     base=$(basename "$src" .c)

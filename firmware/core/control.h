@@ -104,7 +104,7 @@ void d1_reset(d1_ctrl_t *c);
 /* One 100 Hz tick: runs the section, writes the saturated voltage, returns section | flags (>= 0) or
  * MFLC_ERR_ARG. Scaling and overflow: Q16.16 throughout, PD sums in int64, output saturated to
  * [v_min, v_max]. */
-int d1_step(d1_ctrl_t *c, const d1_sensors_t *s, q16_t *volts_out);
+MFLC_WARN_UNUSED int d1_step(d1_ctrl_t *c, const d1_sensors_t *s, q16_t *volts_out);
 
 /* Apply the selected substitute target displacement: x_T = x_now + dx (eq. 2.1), saturating. */
 void d1_set_dx(d1_ctrl_t *c, q16_t dx);
@@ -152,7 +152,7 @@ MFLC_WARN_UNUSED int d2_lean_start(d2_lean_t *c, q16_t theta_t1, q16_t vout1, q1
 
 /* One tick: returns the phase that ran (enum d2_phase). Scaling and overflow: V sum in int64 (no
  * overflow in 2^31 ticks at any voltage), compared with the Q16.16 budget. */
-int d2_lean_step(d2_lean_t *c, const d1_sensors_t *s, q16_t *volts_out);
+MFLC_WARN_UNUSED int d2_lean_step(d2_lean_t *c, const d1_sensors_t *s, q16_t *volts_out);
 
 /* Back to IDLE, PD cleared. */
 void d2_lean_reset(d2_lean_t *c);
@@ -207,7 +207,7 @@ MFLC_WARN_UNUSED int d2_drone_init(d2_drone_t *c, const d2_drone_config_t *cfg, 
 
 /* One tick: returns mode | flags. Scaling and overflow: distance test dx^2 + dy^2 < r^2 in int64 Q32.32
  * (no square root), angles saturated to +-max_angle. */
-int d2_drone_step(d2_drone_t *c, const d2_drone_sensors_t *s, d2_attitude_t *out);
+MFLC_WARN_UNUSED int d2_drone_step(d2_drone_t *c, const d2_drone_sensors_t *s, d2_attitude_t *out);
 
 /* Apply the three selected target angles (held until the next decision), saturated to +-max_angle. */
 void d2_drone_set_targets(d2_drone_t *c, q16_t roll, q16_t pitch, q16_t yaw);

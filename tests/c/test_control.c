@@ -65,7 +65,7 @@ static void test_d1_substitute_target(void)
     CHECK_EQ(c.renewals, 3);
     /* saturation: a far target clips the output to v_min/v_max */
     d1_set_dx(&c, Q16_INT(2));
-    (void)d1_step(&c, &s, &u);
+    CHECK_EQ(d1_step(&c, &s, &u), D1_SWING);
     CHECK_EQ(u, Q16_INT(12));
 }
 
@@ -111,7 +111,7 @@ static void test_d1_inverted_section(void)
     CHECK_EQ(d1_init(&c, &cfg), MFLC_OK);
     q16_t u;
     d1_sensors_t s = hanging(0);
-    (void)d1_step(&c, &s, &u);
+    CHECK_EQ(d1_step(&c, &s, &u), D1_SWING | D1_FLAG_DECISION);
     d1_set_dx(&c, Q16_MILLI(50));
     /* swing up arrives near upright: theta = 2 pi + 0.2 wraps to 0.2 < capture 0.3 */
     s.theta = Q16_TWO_PI + Q16_MILLI(200);

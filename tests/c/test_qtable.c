@@ -458,6 +458,54 @@ static void test_sparse_equals_dense(void)
     CHECK_EQ(diff, 0);
 }
 
+/* Property: under random begin / chunk / commit / abort / boundary sequences with stale versions, wrong
+ * hashes, wrong CRCs and bytes corrupted in transit, the active table is always exactly the image its
+ * identity names (its CRC matches), its version never decreases, and tables do get swapped in. */
+static void test_random_transfers_never_corrupt(void)
+{
+    static uint8_t pimg[IMG];
+    qtable_store_t st;
+    qtable_config_t c = dense_cfg();
+    CHECK_EQ(qtable_init(&st, &c), MFLC_OK);
+    uint32_t x = 12345u, last_version = 0, violations = 0, swaps = 0;
+#define NEXT() (x = x * 1664525u + 1013904223u, x >> 8)
+    for (int round = 0; round < 20000; round++) {
+        uint32_t op = NEXT() % 8u;
+        if (op == 0) {
+            for (uint32_t i = 0; i < IMG; i++) pimg[i] = (uint8_t)NEXT();
+            qtable_identity_t id;
+            qtable_identity(&st, &id);
+            qtable_desc_t d = {7, QTABLE_KIND_DENSE, 12, NS, NA, 0, 0, HASH, id.version + NEXT() % 3u, crc32_compute(pimg, IMG)};
+            if (NEXT() % 4u == 0) d.crc32 ^= 1u << (NEXT() % 32u);
+            if (NEXT() % 8u == 0) d.disc_hash ^= 4u;
+            (void)!qtable_begin(&st, &d);
+        } else if (op <= 2) {
+            uint32_t i = NEXT() % (NCH + 1u);
+            uint32_t off = i * QTABLE_CHUNK_BYTES + (NEXT() % 8u == 0 ? 2u : 0u);
+            uint8_t tmp[QTABLE_CHUNK_BYTES];
+            uint32_t len = off < IMG ? (IMG - off < QTABLE_CHUNK_BYTES ? IMG - off : QTABLE_CHUNK_BYTES) : 4u;
+            memcpy(tmp, pimg + (off < IMG ? off : 0u), off < IMG ? len : 4u);
+            if (NEXT() % 6u == 0) tmp[NEXT() % len] ^= 0x40u;
+            (void)!qtable_write_chunk(&st, off, tmp, len);
+        } else if (op == 3) {
+            (void)!send_all(&st, pimg, IMG);
+        } else if (op == 4) {
+            (void)!qtable_commit(&st);
+        } else if (op == 5 && NEXT() % 4u == 0) {
+            qtable_abort(&st);
+        } else {
+            swaps += qtable_tick_boundary(&st);
+        }
+        qtable_identity_t id;
+        qtable_identity(&st, &id);
+        if (crc32_compute(qtable_row(&st, 0), IMG) != id.crc32 || id.version < last_version) violations++;
+        last_version = id.version;
+    }
+#undef NEXT
+    CHECK_EQ(violations, 0);
+    CHECK(swaps > 50);
+}
+
 int main(void)
 {
     RUN_TEST(test_init);
@@ -469,5 +517,6 @@ int main(void)
     RUN_TEST(test_sparse_basics);
     RUN_TEST(test_sparse_transfer);
     RUN_TEST(test_sparse_equals_dense);
+    RUN_TEST(test_random_transfers_never_corrupt);
     return CHECK_DONE();
 }
