@@ -12,7 +12,10 @@ Both classes are context managers with the same byte-stream interface::
 
 ``read(n, timeout)`` returns up to ``n`` bytes: fewer only when ``timeout`` seconds pass or the link
 reaches end of file (pyserial semantics). ``write(data)`` sends everything. ``close()`` closes the link,
-stops the process if it has not ended by itself and returns its exit status.
+stops the process if it has not ended by itself and returns its exit status. Also: ``pid``,
+``returncode``, ``wait(timeout)``, ``fileno()`` (for select), ``stderr_text()`` (QEMU semihosting text
+lands there), and ``url`` (pty path or ``socket://...``) for ``connect=False``, where the helper only
+starts the firmware and an outside client (the host CLI, pyserial) opens the link.
 
 Binaries default to ``<repo>/build/native`` and ``<repo>/build/stm32`` (environment ``MFLC_BUILD_NATIVE``
 and ``MFLC_BUILD_STM32`` override the directories). ``MFLC_PIN_CPU=<n>`` pins the firmware process to
@@ -132,7 +135,6 @@ class FirmwareProcess:
         assert self.proc is not None
         return self.proc.wait(timeout)
 
-    @property
     def stderr_text(self) -> str:
         """Everything the process wrote to stderr so far (QEMU semihosting text lands here too)."""
         with self._stderr_cond:

@@ -53,7 +53,7 @@ def qemu_image() -> Path:
 
 
 def _ready(fw) -> None:
-    assert fw.read(1, timeout=10.0) == b"R", f"no boot banner; stderr: {fw.stderr_text!r}"
+    assert fw.read(1, timeout=10.0) == b"R", f"no boot banner; stderr: {fw.stderr_text()!r}"
 
 
 def _u32(fw, cmd: bytes) -> int:
@@ -197,7 +197,7 @@ def test_qemu_hardfault_is_reported(qemu_image):
         fw.write(b"F")
         assert fw.wait(10.0) == EXIT_HARDFAULT
         time.sleep(0.1)
-        assert "HardFault pc=" in fw.stderr_text
+        assert "HardFault pc=" in fw.stderr_text()
 
 
 # ---------------------------------------------------------------- measurement (prints, never fails on speed)
