@@ -415,3 +415,38 @@ class QemuFirmware(FirmwareProcess):
         except BaseException:
             self.close(0.5)
             raise
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Start a firmware for an outside client and print where to connect:
+
+        python -m hil_sim.firmware_proc qemu             # prints "URL socket://127.0.0.1:<port>"
+        python -m hil_sim.firmware_proc native --link pty  # prints "URL /dev/pts/N"
+
+    Runs until the firmware exits (its status is returned) or Ctrl-C.
+    """
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m hil_sim.firmware_proc", description=main.__doc__.split("\n")[0])
+    ap.add_argument("kind", choices=("native", "qemu"))
+    ap.add_argument("--image", help="firmware binary (default build/native/mflc_fw or build/stm32/mflc_fw.elf)")
+    ap.add_argument("--link", choices=("pty", "tcp"), default="tcp")
+    ap.add_argument("--icount", default=DEFAULT_ICOUNT, help="QEMU -icount option, '' for none")
+    args = ap.parse_args(argv)
+    if args.kind == "qemu":
+        if args.link != "tcp":
+            ap.error("QEMU is served on TCP only (use -serial pty in QEMU directly for a pty)")
+        fw: FirmwareProcess = QemuFirmware(args.image, icount=args.icount or None, link="tcp", connect=False)
+    else:
+        fw = NativeFirmware(args.image, link=args.link, connect=False)
+    print(f"URL {fw.url}", flush=True)
+    try:
+        return fw.wait()
+    except KeyboardInterrupt:
+        return fw.close() or 0
+    finally:
+        fw.close()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
