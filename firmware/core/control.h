@@ -5,9 +5,11 @@
 #include <stdbool.h>
 #include <stdint.h>
 
+#include "discretise.h"
 #include "fixp.h"
 #include "mflc_err.h"
 #include "pd.h"
+#include "policy.h"
 
 /* ======================================================================================================
  * D1 - swing-up by substitute targets (seed chapter 2.2.1). Three sections:
@@ -214,6 +216,13 @@ void d2_drone_set_targets(d2_drone_t *c, q16_t roll, q16_t pitch, q16_t yaw);
 
 /* New episode: same goal, PDs cleared, decision requested on the next tick. */
 void d2_drone_reset(d2_drone_t *c);
+
+/* The decision of seed 3.3: one action per knowledge (rows[0] = Q_roll, rows[1] = Q_pitch, rows[2] = Q_yaw,
+ * each the row of the current state), selected with the policy in that order (so the PRNG draws are
+ * roll, pitch, yaw), mapped to angles on angle_axis (theta_T = -0.25 + 0.05 i) and applied with
+ * d2_drone_set_targets(). actions_out (3 entries) may be NULL. */
+MFLC_WARN_UNUSED int d2_drone_decide(d2_drone_t *c, policy_t *p, const int16_t *const rows[3], uint32_t n_actions,
+                                     const disc_axis_t *angle_axis, uint32_t *actions_out);
 
 /* ======================================================================================================
  * D3 compound function (seed 4.4): Q_All(a) = min_n Q_n(s_n, a) (eq. 4.7), K(a) = the n attaining it

@@ -139,3 +139,20 @@ void d2_drone_set_targets(d2_drone_t *c, q16_t roll, q16_t pitch, q16_t yaw)
     c->learned.pitch = q16_clamp(pitch, q16_neg(lim), lim);
     c->learned.yaw = q16_clamp(yaw, q16_neg(lim), lim);
 }
+
+/* Select roll, pitch and yaw target angles from the three knowledges and apply them. */
+int d2_drone_decide(d2_drone_t *c, policy_t *p, const int16_t *const rows[3], uint32_t n_actions,
+                    const disc_axis_t *angle_axis, uint32_t *actions_out)
+{
+    if (c == NULL || p == NULL || rows == NULL || angle_axis == NULL) return MFLC_ERR_ARG;
+    q16_t ang[3];
+    for (uint32_t k = 0u; k < 3u; k++) {
+        uint32_t a;
+        int rc = policy_step(p, rows[k], n_actions, &a);
+        if (rc == MFLC_OK) rc = disc_axis_value(angle_axis, a, &ang[k]);
+        if (rc != MFLC_OK) return rc;
+        if (actions_out != NULL) actions_out[k] = a;
+    }
+    d2_drone_set_targets(c, ang[0], ang[1], ang[2]);
+    return MFLC_OK;
+}

@@ -247,6 +247,36 @@ static void test_d2_drone(void)
     CHECK_EQ(d2_drone_step(&c, &s, &a) & D2_DRONE_MODE_MASK, D2_DRONE_LEARNED);
 }
 
+/* One decision from three knowledges (greedy): rows pick indices 7, 2, 5 -> 0.10, -0.15, 0.0 rad. */
+static void test_d2_drone_decide(void)
+{
+    d2_drone_t c;
+    d2_drone_config_t cfg = {pdc(Q16_MILLI(200), 0, Q16_INT(1)), pdc(Q16_MILLI(200), 0, Q16_INT(1)), Q16_INT(1), 100,
+                             Q16_MILLI(250), 0};
+    CHECK_EQ(d2_drone_init(&c, &cfg, 0, 0), MFLC_OK);
+    policy_t p;
+    policy_config_t pc = {POLICY_GREEDY, 0, 1, 1u, 1u};
+    CHECK_EQ(policy_init(&p, &pc), MFLC_OK);
+    const disc_axis_t ang = {Q16_MILLI(-250), Q16_MILLI(250), Q16_MILLI(50)};
+    int16_t qr[11] = {0}, qp[11] = {0}, qy[11] = {0};
+    qr[7] = 100;
+    qp[2] = 5;
+    qp[9] = 5; /* tie: lowest index */
+    qy[5] = 1;
+    const int16_t *rows[3] = {qr, qp, qy};
+    uint32_t acts[3];
+    CHECK_EQ(d2_drone_decide(&c, &p, rows, 11, &ang, acts), MFLC_OK);
+    CHECK_EQ(acts[0], 7);
+    CHECK_EQ(acts[1], 2);
+    CHECK_EQ(acts[2], 5);
+    CHECK_EQ(c.learned.roll, Q16_MILLI(-250) + 7 * Q16_MILLI(50));
+    CHECK_EQ(c.learned.pitch, Q16_MILLI(-250) + 2 * Q16_MILLI(50));
+    CHECK_EQ(c.learned.yaw, Q16_MILLI(-250) + 5 * Q16_MILLI(50));
+    const disc_axis_t narrow = {Q16_MILLI(-100), Q16_MILLI(100), Q16_MILLI(50)}; /* 5 points: action 7 has no angle */
+    CHECK_EQ(d2_drone_decide(&c, &p, rows, 11, &narrow, acts), MFLC_ERR_RANGE);
+    CHECK_EQ(d2_drone_decide(&c, &p, rows, 11, NULL, acts), MFLC_ERR_ARG);
+}
+
 /* eq. 4.7-4.9 with Q in [0, 1] as Q3.12 (1.0 = 4096). */
 static void test_d3_merge(void)
 {
@@ -299,6 +329,7 @@ int main(void)
     RUN_TEST(test_d1_omega_rule_and_errors);
     RUN_TEST(test_d2_lean_budget);
     RUN_TEST(test_d2_drone);
+    RUN_TEST(test_d2_drone_decide);
     RUN_TEST(test_d3_merge);
     return CHECK_DONE();
 }
