@@ -48,7 +48,8 @@ MFLC_WARN_UNUSED int pd_init(pd_t *pd, const pd_config_t *cfg);
  * once. Finite-difference D divides the int64 product kd*delta by dt (rounded). The integral term
  * I += round(round(ki*e) * dt) is kept in output units, clamped to the output limits, and frozen while
  * the output is saturated in the direction the increment would push (conditional integration).
- * Error vs exact real arithmetic on the same quantised inputs: <= 1.5 LSB for PD (RATE mode). */
+ * Error vs exact real arithmetic on the same quantised gains and inputs, unsaturated, ki = 0: <= 1 LSB
+ * (two products each rounded to <= 0.5 LSB; tests/c/test_pd.c asserts <= 2 LSB over random inputs). */
 q16_t pd_step(pd_t *pd, q16_t setpoint, q16_t measurement, q16_t measurement_rate);
 
 /* Clear the integrator and derivative history (configuration kept). */
