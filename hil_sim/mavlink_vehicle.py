@@ -13,9 +13,10 @@ Time is *simulation time*: one :meth:`~MavlinkVehicle.step` is 10 ms.  Every rat
 stamp (heartbeat period, offboard-loss timeout, auto-disarm, ``time_boot_ms``) is counted in steps, so
 the vehicle behaves the same in real time (:meth:`~MavlinkVehicle.start`) and in lockstep.
 
-Frames: the plant is NED (see :mod:`hil_sim.plants.quadrotor`); ``LOCAL_POSITION_NED`` is the plant
-state relative to the take-off point, ``GLOBAL_POSITION_INT`` puts that point at ``home`` (lat, lon,
-alt AMSL) with a flat-earth projection.  Telemetry is ground truth (no sensor noise).
+Frames: the plant is NED (see :mod:`hil_sim.plants.quadrotor`); ``LOCAL_POSITION_NED`` and
+``SET_POSITION_TARGET_LOCAL_NED`` use the plant's frame as is (its origin plays PX4's EKF origin),
+``GLOBAL_POSITION_INT`` puts that origin at ``home`` (lat, lon, alt AMSL) with a flat-earth projection,
+``HOME_POSITION`` is where the vehicle last armed.  Telemetry is ground truth (no sensor noise).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import select
 import struct
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -285,7 +287,7 @@ class MavlinkVehicle:
         self._flown_since_arm = False
         self._xy_speed_max: float | None = None
         self._announced: tuple[Any, ...] = (self.armed, self.mode, self._landed_state())
-        self.statustexts: list[tuple[int, str]] = []  # (severity, text) sent, for tests and logs
+        self.statustexts: deque[tuple[int, str]] = deque(maxlen=200)  # (severity, text), newest last
         self.overruns = 0  # real-time ticks that could not keep up
 
     # ------------------------------------------------------------------------------------ public API
@@ -702,7 +704,7 @@ class MavlinkVehicle:
         result = M.MAV_RESULT_UNSUPPORTED
         after = None
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
-            result = self._cmd_arm(prm[0], prm[1])
+            result = self._cmd_arm(prm[0], prm[1]) if math.isfinite(prm[0]) else M.MAV_RESULT_DENIED
         elif cmd == M.MAV_CMD_NAV_TAKEOFF:
             result = self._cmd_takeoff(prm[6])
         elif cmd == M.MAV_CMD_NAV_LAND:
@@ -713,7 +715,8 @@ class MavlinkVehicle:
             result = self._set_mode(FlightMode.HOLD)
         elif cmd == M.MAV_CMD_DO_SET_MODE:
             result = M.MAV_RESULT_DENIED
-            if int(prm[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and math.isfinite(prm[1]):
+            if (math.isfinite(prm[0]) and math.isfinite(prm[1])
+                    and int(prm[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
                 mode = FlightMode.from_px4(int(prm[1]), int(prm[2]) if math.isfinite(prm[2]) else 0)
                 result = self._set_mode(mode) if mode is not None else M.MAV_RESULT_UNSUPPORTED
         elif cmd == M.MAV_CMD_DO_REPOSITION:
@@ -801,8 +804,8 @@ class MavlinkVehicle:
         m = msg.type_mask
         prev = self._sp if self._sp.get("kind") == "local" else {}
         sp: dict[str, Any] = {"kind": "local", "alt": prev.get("alt", self.plant.altitude_m)}
-        sp["pos_xy"] = None if m & 0b11 else (msg.x + self.home_ned[0], msg.y + self.home_ned[1])
-        sp["pos_z"] = None if m & 0b100 else msg.z + self.home_ned[2]
+        sp["pos_xy"] = None if m & 0b11 else (msg.x, msg.y)
+        sp["pos_z"] = None if m & 0b100 else msg.z
         sp["vel_xy"] = None if m & 0b11000 else (msg.vx, msg.vy)
         sp["vel_z"] = None if m & 0b100000 else msg.vz
         sp["acc_xy"] = None if m & 0b11000000 else (msg.afx, msg.afy)
@@ -861,6 +864,24 @@ class MavlinkVehicle:
         hdr = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, reply_op, size, opcode, 0, 0, 0)
         payload = list(hdr + data) + [0] * (251 - len(hdr) - len(data))
         link.mav.file_transfer_protocol_send(0, msg.get_srcSystem(), msg.get_srcComponent(), payload)
+
+    # mission protocol: there are no missions, fences or rally points; say so at once so that ground
+    # stations (QGroundControl, MAVProxy) do not wait for a time-out
+    def _on_MISSION_REQUEST_LIST(self, msg: Any, link: _Link) -> None:
+        if self._for_me(msg):
+            link.mav.mission_count_send(msg.get_srcSystem(), msg.get_srcComponent(), 0,
+                                        getattr(msg, "mission_type", 0))
+
+    def _on_MISSION_CLEAR_ALL(self, msg: Any, link: _Link) -> None:
+        if self._for_me(msg):
+            link.mav.mission_ack_send(msg.get_srcSystem(), msg.get_srcComponent(), M.MAV_MISSION_ACCEPTED,
+                                      getattr(msg, "mission_type", 0))
+
+    def _on_MISSION_COUNT(self, msg: Any, link: _Link) -> None:
+        if self._for_me(msg):
+            result = M.MAV_MISSION_ACCEPTED if msg.count == 0 else M.MAV_MISSION_UNSUPPORTED
+            link.mav.mission_ack_send(msg.get_srcSystem(), msg.get_srcComponent(), result,
+                                      getattr(msg, "mission_type", 0))
 
     def _on_TIMESYNC(self, msg: Any, link: _Link) -> None:
         if msg.tc1 == 0:
@@ -950,8 +971,7 @@ class MavlinkVehicle:
             w, x, y, z = _euler_to_quat(p.roll, p.pitch, p.yaw)
             mav.attitude_quaternion_send(t_ms, w, x, y, z, pr, qr, rr)
         elif mid == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            hx, hy, hz = self.home_ned
-            mav.local_position_ned_send(t_ms, p.x - hx, p.y - hy, p.z - hz, p.vx, p.vy, p.vz)
+            mav.local_position_ned_send(t_ms, p.x, p.y, p.z, p.vx, p.vy, p.vz)
         elif mid == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             lat, lon = self._ned_to_latlon(p.x, p.y)
             hdg = int(round(math.degrees(p.yaw) * 100)) % 36000

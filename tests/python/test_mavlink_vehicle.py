@@ -226,6 +226,9 @@ def test_heartbeat_is_px4_quadrotor_mavlink2(lockstep):
     assert not hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
     assert hb.custom_mode == (4 << 16) | (3 << 24)  # AUTO LOITER = Hold
     assert all(frame[0] == 0xFD for frame in client.raw)  # every frame is MAVLink 2
+    client.mav.mission_request_list_send(1, 1, mavlink2.MAV_MISSION_TYPE_MISSION)
+    mc = client.wait("MISSION_COUNT")
+    assert mc.count == 0 and (mc.target_system, mc.target_component) == (255, 190)
 
 
 def test_params_bytewise_ints_request_message_and_ftp_nak(lockstep):
