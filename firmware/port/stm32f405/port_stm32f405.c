@@ -42,6 +42,7 @@ static void clock_init(void)
 {
     /* 5 wait states at 168 MHz and 2.7-3.6 V (RM0090 table 10), before raising the clock. */
     FLASH_ACR = (FLASH_ACR & ~FLASH_ACR_LATENCY_MASK) | 5u | FLASH_ACR_PRFTEN | FLASH_ACR_ICEN | FLASH_ACR_DCEN;
+    (void)FLASH_ACR; /* read back: the new latency is in effect before the clock rises */
     RCC_CR |= RCC_CR_HSION;
     /* HSI 16 MHz / M 8 = 2 MHz VCO input, * N 168 = 336 MHz VCO, / P 2 = 168 MHz, / Q 7 = 48 MHz. */
     RCC_PLLCFGR = (RCC_PLLCFGR & ~RCC_PLLCFGR_FIELDS) | (8u << RCC_PLLCFGR_PLLM_SHIFT) |
