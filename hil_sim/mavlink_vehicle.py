@@ -95,6 +95,8 @@ class VehiclePose:
     mode: str
     landed_state: int  # MAV_LANDED_STATE
     on_ground: bool
+    collision: bool = False  # the plant's info of the last step (obstacles, bounds of the plant)
+    out_of_range: bool = False
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -275,6 +277,8 @@ class MavlinkVehicle:
         self.armed = False
         self.mode = FlightMode.HOLD
         self._lock = threading.RLock()
+        self._step_count = 0
+        self._clock = 0.0  # simulation time [s] = steps * dt
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._sp_time = -math.inf  # sim time of the last offboard set point
@@ -283,28 +287,48 @@ class MavlinkVehicle:
         self._hold_yaw = self.plant.yaw
         self._alt_sp = self.plant.altitude_m
         self._takeoff_alt = 0.0
-        self._landed_since = self.plant.time_s
+        self._landed_since = 0.0
         self._flown_since_arm = False
         self._xy_speed_max: float | None = None
         self._announced: tuple[Any, ...] = (self.armed, self.mode, self._landed_state())
         self.statustexts: deque[tuple[int, str]] = deque(maxlen=200)  # (severity, text), newest last
         self.overruns = 0  # real-time ticks that could not keep up
+        self.last_info: dict[str, Any] = {}
 
     # ------------------------------------------------------------------------------------ public API
     @property
     def time_s(self) -> float:
-        """Simulation time since boot [s]."""
-        return self.plant.time_s
+        """Simulation time since the vehicle booted [s] (monotonic across :meth:`reset`)."""
+        return self._clock
 
     def pose(self) -> VehiclePose:
         """Ground truth for the HIL bridge (thread-safe)."""
         with self._lock:
             p = self.plant
             return VehiclePose(
-                time_s=p.time_s, position_ned=(p.x, p.y, p.z), velocity_ned=(p.vx, p.vy, p.vz),
+                time_s=self._clock, position_ned=(p.x, p.y, p.z), velocity_ned=(p.vx, p.vy, p.vz),
                 attitude=(p.roll, p.pitch, p.yaw), body_rates=tuple(float(v) for v in p.body_rates),
                 altitude_m=p.altitude_m, armed=self.armed, mode=self.mode.name,
-                landed_state=self._landed_state(), on_ground=p.on_ground)
+                landed_state=self._landed_state(), on_ground=p.on_ground,
+                collision=bool(self.last_info.get("collision", False)),
+                out_of_range=bool(self.last_info.get("out_of_range", False)))
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> VehiclePose:
+        """Start a new episode: reset the plant (``Quadrotor.reset`` options, e.g. ``position``,
+        ``altitude_m``, ``on_ground``), drop set points, and hold there - armed if the plant starts in
+        the air, disarmed on the ground.  Simulation time keeps running (``time_boot_ms`` stays monotonic)."""
+        with self._lock:
+            t = self._clock
+            _, self.last_info = self.plant.reset(seed=seed, options=options)
+            self._sp, self._sp_time = {}, -math.inf
+            self.armed = not self.plant.on_ground
+            self._flown_since_arm = self.armed
+            self._landed_since = t
+            self.mode = FlightMode.HOLD
+            self._enter_mode(FlightMode.HOLD)
+            if self.armed:
+                self.home_ned = (self.plant.x, self.plant.y, 0.0)
+        return self.pose()
 
     def step(self, *, wait_for_message_s: float = 0.0) -> VehiclePose:
         """Service inbound messages, advance the simulation 10 ms, send what is due; returns the pose.
@@ -419,7 +443,7 @@ class MavlinkVehicle:
             prev_alt = self._sp.get("alt") if self._sp.get("kind") == "attitude" else None
             self._sp = {"kind": "attitude", "att": (roll, pitch, yaw), "rates": None, "thrust": thrust,
                         "alt": self.plant.altitude_m if prev_alt is None else prev_alt}
-            self._sp_time = self.plant.time_s
+            self._sp_time = self._clock
 
     def set_message_interval(self, msg_id: int, interval_s: float | None) -> None:
         """Stream ``msg_id`` every ``interval_s`` seconds of simulation time; None stops it."""
@@ -443,7 +467,7 @@ class MavlinkVehicle:
     # ------------------------------------------------------------------------------- flight control
     def _control_and_step(self) -> None:
         p = self.plant
-        now = p.time_s
+        now = self._clock
         dt = p.params.dt_s
         # offboard loss failsafe
         if self.mode is FlightMode.OFFBOARD and now - self._sp_time > self._param("COM_OF_LOSS_T"):
@@ -479,18 +503,20 @@ class MavlinkVehicle:
                 action = {"roll": 0.0, "pitch": 0.0, "yaw": p.yaw, "thrust": 0.0}  # armed, idle
             else:
                 action = self._position_action(self._hold_target[:2], self._alt_sp, self._hold_yaw)
-        p.step(action)
+        _, _, _, _, self.last_info = p.step(action)
+        self._step_count += 1
+        self._clock = self._step_count * p.params.dt_s
         # land detector and auto-disarm
         if not p.on_ground:
             self._flown_since_arm = self._flown_since_arm or self.armed
-            self._landed_since = p.time_s
+            self._landed_since = self._clock
         elif self.armed:
             timeout = self._param("COM_DISARM_LAND" if self._flown_since_arm else "COM_DISARM_PRFLT")
             if self.mode not in (FlightMode.TAKEOFF, FlightMode.OFFBOARD) or self._flown_since_arm:
-                if timeout > 0 and p.time_s - self._landed_since >= timeout:
+                if timeout > 0 and self._clock - self._landed_since >= timeout:
                     self._disarm_now("Disarmed by auto disarm")
             else:
-                self._landed_since = p.time_s
+                self._landed_since = self._clock
 
     def _offboard_action(self, dt: float) -> dict[str, Any]:
         sp = self._sp
@@ -573,7 +599,7 @@ class MavlinkVehicle:
     def _set_mode(self, mode: FlightMode) -> int:
         if mode is self.mode:
             return M.MAV_RESULT_ACCEPTED  # idempotent: MAVSDK resends commands
-        if mode is FlightMode.OFFBOARD and self.plant.time_s - self._sp_time > self._param("COM_OF_LOSS_T"):
+        if mode is FlightMode.OFFBOARD and self._clock - self._sp_time > self._param("COM_OF_LOSS_T"):
             self._statustext(M.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
             return M.MAV_RESULT_DENIED
         if mode is FlightMode.TAKEOFF:
@@ -604,7 +630,7 @@ class MavlinkVehicle:
                 return M.MAV_RESULT_DENIED
             self.armed = True
             self._flown_since_arm = not p.on_ground
-            self._landed_since = p.time_s
+            self._landed_since = self._clock
             self.home_ned = (p.x, p.y, p.z)
             self._enter_mode(self.mode if self.mode is not FlightMode.LAND else FlightMode.HOLD)
             self._statustext(M.MAV_SEVERITY_INFO, "Armed by external command")
@@ -774,7 +800,7 @@ class MavlinkVehicle:
                 self._intervals.pop(mid, None)
         else:
             self._intervals[mid] = max(us / 1e6, self.plant.params.dt_s)
-        self._next_due[mid] = self.plant.time_s
+        self._next_due[mid] = self._clock
         return M.MAV_RESULT_ACCEPTED
 
     def _on_SET_ATTITUDE_TARGET(self, msg: Any, link: _Link) -> None:
@@ -796,7 +822,7 @@ class MavlinkVehicle:
             sp["thrust"] = min(max(float(msg.thrust), 0.0), 1.0)
         sp["alt"] = prev.get("alt", self.plant.altitude_m)
         self._sp = sp
-        self._sp_time = self.plant.time_s
+        self._sp_time = self._clock
 
     def _on_SET_POSITION_TARGET_LOCAL_NED(self, msg: Any, link: _Link) -> None:
         if not self._for_me(msg) or msg.coordinate_frame != M.MAV_FRAME_LOCAL_NED:
@@ -814,7 +840,7 @@ class MavlinkVehicle:
         if sp["yaw"] is None and sp["yaw_rate"] is not None:
             sp["yaw"] = prev.get("yaw", self.plant.yaw)
         self._sp = sp
-        self._sp_time = self.plant.time_s
+        self._sp_time = self._clock
 
     def _on_PARAM_REQUEST_LIST(self, msg: Any, link: _Link) -> None:
         if self._for_me(msg):
@@ -885,14 +911,14 @@ class MavlinkVehicle:
 
     def _on_TIMESYNC(self, msg: Any, link: _Link) -> None:
         if msg.tc1 == 0:
-            link.mav.timesync_send(int(self.plant.time_s * 1e9), msg.ts1)
+            link.mav.timesync_send(int(self._clock * 1e9), msg.ts1)
 
     def _on_HEARTBEAT(self, msg: Any, link: _Link) -> None:
         pass  # ground stations: nothing to do (no GCS-loss failsafe: NAV_DLL_ACT = 0)
 
     # ----------------------------------------------------------------------------------- outbound
     def _send_streams(self) -> None:
-        now = self.plant.time_s
+        now = self._clock
         # state changes are announced at once (PX4 waits for the next 1 Hz heartbeat; clients then
         # see mode, arming and landing changes up to a second late)
         state = (self.armed, self.mode, self._landed_state())
@@ -933,8 +959,8 @@ class MavlinkVehicle:
     def _send_message(self, mid: int, link: _Link) -> None:
         p = self.plant
         mav = link.mav
-        t_ms = int(p.time_s * 1000) & 0xFFFFFFFF
-        t_us = int(p.time_s * 1e6)
+        t_ms = int(self._clock * 1000) & 0xFFFFFFFF
+        t_us = int(self._clock * 1e6)
         if mid == M.MAVLINK_MSG_ID_HEARTBEAT:
             base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
             if self.mode in (FlightMode.HOLD, FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.RTL,

@@ -399,3 +399,32 @@ def test_signing_rejects_unsigned_commands():
     finally:
         client.close()
         vehicle.close()
+
+
+def test_reset_starts_an_episode_in_the_air_and_reports_collisions():
+    from hil_sim.plants.quadrotor import Quadrotor
+
+    plant = Quadrotor(obstacles=[(2.0, 0.0)], bounds_m=10.0)
+    v = MavlinkVehicle(plant, f"udpout:127.0.0.1:{free_udp_port()}", streams=False)
+    try:
+        for _ in range(10):
+            v.step()
+        t = v.time_s
+        pose = v.reset(options={"position": (-1.0, 0.0), "altitude_m": 1.0})
+        assert pose.armed and pose.mode == "HOLD" and not pose.on_ground
+        assert pose.position_ned == pytest.approx((-1.0, 0.0, -1.0))
+        assert v.time_s == pytest.approx(t)  # the vehicle clock keeps running
+        for _ in range(100):
+            pose = v.step()
+        assert pose.position_ned == pytest.approx((-1.0, 0.0, -1.0), abs=0.02)  # holds there
+        v.set_attitude_target(0.0, -0.2, 0.0)  # nose down, altitude held: fly north into the obstacle
+        assert v.set_mode("offboard") == mavlink2.MAV_RESULT_ACCEPTED
+        for _ in range(500):
+            v.set_attitude_target(0.0, -0.2, 0.0)
+            pose = v.step()
+            if pose.collision:
+                break
+        assert pose.collision and not pose.out_of_range
+        assert pose.altitude_m == pytest.approx(1.0, abs=0.05)
+    finally:
+        v.close()
