@@ -113,6 +113,7 @@ def test_mavsdk_discovers_reads_telemetry_and_flies(vehicle_port):
             await _poll(tel.flight_mode, lambda m: m == Fm.HOLD, 10.0, "hold after take-off")
             assert await tel.in_air() is True
             start = (await tel.position_velocity_ned()).position
+            assert -start.down_m == pytest.approx(2.0, abs=0.15)  # the take-off altitude we set
 
             # offboard attitude: nose down 10 deg, right 5 deg, thrust about hover, for 3 s
             await off.set_attitude(Attitude(5.0, -10.0, 0.0, 0.51))
