@@ -53,7 +53,7 @@ component      unit   limit                  note
 =============  =====  =====================  ===============================================
 roll, pitch    rad    tilt_max_rad = 0.35    clipped so that sqrt(roll^2 + pitch^2) <= tilt_max
 yaw            rad    any (wrapped)          tracked at most at yaw_rate_max_rad_s
-altitude_m     m      0 .. 100               climb/descent rates limited (below)
+altitude_m     m      -1 .. 100              rate limited (below); < 0 presses onto the ground
 thrust         1      0 .. 1                 0.5 = hover; thrust-to-weight ratio 1/hover = 2
 =============  =====  =====================  ===============================================
 
@@ -452,7 +452,7 @@ class Quadrotor:
                     self.altitude_setpoint_m = self.altitude_m
                 tg.thrust = None
                 if action.get("altitude_m") is not None:
-                    self.altitude_setpoint_m = min(max(float(action["altitude_m"]), 0.0), 100.0)
+                    self.altitude_setpoint_m = min(max(float(action["altitude_m"]), -1.0), 100.0)
         else:
             a = np.asarray(action, dtype=np.float64).ravel()
             if a.size not in (3, 4):
@@ -463,7 +463,7 @@ class Quadrotor:
                 self.altitude_setpoint_m = self.altitude_m
             tg.thrust = None
             if a.size == 4:
-                self.altitude_setpoint_m = min(max(float(a[3]), 0.0), 100.0)
+                self.altitude_setpoint_m = min(max(float(a[3]), -1.0), 100.0)
         if not all(math.isfinite(v) for v in (roll, pitch, yaw)):
             raise ConfigError("action angles must be finite")
         tilt = math.hypot(roll, pitch)
