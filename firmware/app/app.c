@@ -1,5 +1,5 @@
-/* app.c - firmware application: handshake, parameters, table transfer, and the D1 control tick. */
-#include "app.h"
+/* app.c - firmware application core: handshake, parameters, table transfer, modes, ticks, telemetry. */
+#include "app_internal.h"
 
 #include <string.h>
 
@@ -43,22 +43,21 @@ static int param_index(uint16_t id)
     return -1;
 }
 
-static int32_t P(const app_t *a, uint16_t id)
+int32_t app_param(const app_t *a, uint16_t id)
 {
     int i = param_index(id);
     return i < 0 ? 0 : a->params[i];
 }
+#define P(a, id) app_param((a), (id))
 
-/* Raw HIL units -> Q16.16 SI: v * 65536 / div, rounded half away from zero, saturated. */
-static q16_t from_raw(int32_t v, int32_t div)
+q16_t app_from_raw(int32_t v, int32_t div)
 {
     int64_t n = (int64_t)v * 65536;
     int64_t q = (n >= 0 ? n + div / 2 : n - div / 2) / div;
     return q16_sat32(q);
 }
 
-/* Q16.16 SI -> raw i16 units (v * mul / 65536), rounded and saturated to int16. */
-static int16_t to_raw16(q16_t v, int32_t mul)
+int16_t app_to_raw16(q16_t v, int32_t mul)
 {
     int64_t n = (int64_t)v * mul;
     int64_t q = (n >= 0 ? n + 32768 : n - 32768) / 65536;
@@ -67,7 +66,7 @@ static int16_t to_raw16(q16_t v, int32_t mul)
 
 /* ------------------------------------------------------------------------------------------ sending */
 
-static void send(app_t *a)
+void app_send(app_t *a)
 {
     int n = mflc_frame_encode(&a->out, a->tx, sizeof a->tx);
     if (n > 0) {
@@ -82,7 +81,7 @@ static void send_error(app_t *a, uint8_t msg_id, int code, uint32_t detail)
     a->out.u.error.msg_id = msg_id;
     a->out.u.error.code = (uint8_t)(code < 0 ? -code : code);
     a->out.u.error.detail = detail;
-    send(a);
+    app_send(a);
 }
 
 static void send_text(app_t *a, uint8_t severity, uint16_t code, const char *text)
@@ -94,7 +93,7 @@ static void send_text(app_t *a, uint8_t severity, uint16_t code, const char *tex
     size_t n = bounded_strlen(text, sizeof a->out.u.text.text);
     memcpy(a->out.u.text.text, text, n);
     a->out.u.text.text_len = (uint16_t)n;
-    send(a);
+    app_send(a);
 }
 
 static void send_heartbeat(app_t *a)
@@ -104,7 +103,7 @@ static void send_heartbeat(app_t *a)
     a->out.u.heartbeat.tick = a->tick;
     a->out.u.heartbeat.mode = failsafe_active(&a->fs) ? (uint8_t)MFLC_MODE_SAFE : a->mode;
     a->out.u.heartbeat.flags = (uint8_t)((failsafe_active(&a->fs) ? 1u : 0u) | ((a->fs.reasons & FAILSAFE_REASON_GUARD) ? 2u : 0u));
-    send(a);
+    app_send(a);
 }
 
 /* Core error (mflc_err.h) -> protocol error code (enum mflc_error). */
@@ -125,7 +124,7 @@ static int proto_code(int err)
 
 /* ------------------------------------------------------------------------------------------ configuration */
 
-static pd_config_t pd_cfg(q16_t kp, q16_t kd, q16_t lim)
+pd_config_t app_pd_cfg(q16_t kp, q16_t kd, q16_t lim)
 {
     pd_config_t c;
     memset(&c, 0, sizeof c);
@@ -138,19 +137,118 @@ static pd_config_t pd_cfg(q16_t kp, q16_t kd, q16_t lim)
     return c;
 }
 
+const app_design_t *design_for(uint32_t design)
+{
+    switch (design) {
+    case MFLC_DESIGN_D1_SWINGUP: return &app_design_d1;
+    default: return NULL;
+    }
+}
+
+int app_table_init(app_t *a, unsigned id, uint8_t kind, uint32_t n_states, uint32_t n_actions, uint32_t disc_hash)
+{
+    if (id >= APP_MAX_TABLES || n_actions > 0xFFFFu) {
+        return MFLC_ERR_ARG;
+    }
+    if (a->keep_tables && id < a->n_tables && a->n_states[id] == n_states && a->n_actions[id] == n_actions &&
+        a->disc_hash[id] == disc_hash && a->store[id].cfg.kind == kind) {
+        return MFLC_OK; /* a controller parameter changed: the tables stay as they are */
+    }
+    qtable_config_t qc;
+    memset(&qc, 0, sizeof qc);
+    qc.table_id = (uint16_t)id;
+    qc.kind = kind;
+    qc.frac_bits = (uint8_t)P(a, MFLC_PARAM_FRAC_BITS);
+    qc.n_states = n_states;
+    qc.n_actions = (uint16_t)n_actions;
+    qc.initial_value = 0;
+    qc.disc_hash = disc_hash;
+    qc.slot[0] = slot_ptr(id, 0);
+    qc.slot[1] = slot_ptr(id, 1);
+    qc.slot_bytes = APP_SLOT_BYTES;
+    int rc = qtable_init(&a->store[id], &qc);
+    if (rc < 0) {
+        return rc;
+    }
+    a->n_states[id] = n_states;
+    a->n_actions[id] = n_actions;
+    a->disc_hash[id] = disc_hash;
+    if (a->n_tables < id + 1u) {
+        a->n_tables = (uint8_t)(id + 1u);
+    }
+    a->table_error[id] = 0;
+    return MFLC_OK;
+}
+
+void app_send_experience(app_t *a, uint8_t table, uint32_t state, uint16_t action, uint32_t next_state,
+                         uint16_t next_action, uint8_t events, const int16_t *raw, uint16_t n)
+{
+    if (P(a, MFLC_PARAM_EXPERIENCE) == 0) {
+        return;
+    }
+    memset(&a->out, 0, sizeof a->out);
+    a->out.id = MFLC_MSG_EXPERIENCE;
+    mflc_experience_t *e = &a->out.u.experience;
+    e->tick = a->tick;
+    e->table_id = table;
+    e->state = state;
+    e->action = action;
+    e->next_state = next_state;
+    e->next_action = next_action;
+    e->events = events;
+    if (n > sizeof e->raw / sizeof e->raw[0]) {
+        n = (uint16_t)(sizeof e->raw / sizeof e->raw[0]);
+    }
+    memcpy(e->raw, raw, (size_t)n * sizeof raw[0]);
+    e->raw_len = n;
+    app_send(a);
+}
+
+uint32_t app_select(app_t *a, unsigned table, uint32_t state, uint32_t n_actions)
+{
+    uint32_t act = 0;
+    const int16_t *row = table < a->n_tables ? qtable_row(&a->store[table], state) : NULL;
+    if (row == NULL || policy_step(&a->policy, row, n_actions, &act) < 0) {
+        act = n_actions / 2u;
+    }
+    return act;
+}
+
+q16_t app_safe_output(app_t *a, q16_t u, q16_t x, q16_t v, bool running, uint8_t *flags)
+{
+    bool safe = failsafe_active(&a->fs);
+    u = failsafe_output(&a->fs, u, x, v);
+    if (!running && !safe) {
+        u = 0;
+    }
+    u = failsafe_saturate(&a->fs, u);
+    if (safe) {
+        *flags |= 1u;
+    }
+    if (a->fs.reasons & FAILSAFE_REASON_GUARD) {
+        *flags |= 2u;
+    }
+    return u;
+}
+
 /* Builds the recognition function, the tables and the controllers from the parameters. */
 static int configure(app_t *a)
 {
     q16_t vlim = P(a, MFLC_PARAM_V_LIMIT);
     a->configured = false;
-    a->n_tables = 0;
+    if (!a->keep_tables) {
+        a->n_tables = 0;
+    }
+    /* a controller-parameter change keeps the running policy (kind, PRNG state) and failsafe state */
+    policy_t old_policy = a->policy;
+    failsafe_t old_fs = a->fs;
 
     failsafe_config_t fc;
     memset(&fc, 0, sizeof fc);
     fc.timeout_ticks = (uint32_t)P(a, MFLC_PARAM_FAILSAFE_TICKS);
     fc.mode = (uint8_t)P(a, MFLC_PARAM_FAILSAFE_MODE);
     fc.safe_value = 0;
-    fc.hold_pd = pd_cfg(P(a, MFLC_PARAM_D1_INIT_KP), P(a, MFLC_PARAM_D1_INIT_KD), vlim);
+    fc.hold_pd = app_pd_cfg(P(a, MFLC_PARAM_D1_INIT_KP), P(a, MFLC_PARAM_D1_INIT_KD), vlim);
     fc.out_min = -vlim;
     fc.out_max = vlim;
     fc.x_min = P(a, MFLC_PARAM_TRACK_MIN);
@@ -171,58 +269,23 @@ static int configure(app_t *a)
     if (rc < 0) {
         return rc;
     }
+    if (a->keep_tables) {
+        old_policy.cfg.roulette_floor = pc.roulette_floor;
+        a->policy = old_policy;
+        failsafe_config_t cfg = a->fs.cfg;
+        pd_t hold = a->fs.hold;
+        a->fs = old_fs;
+        a->fs.cfg = cfg;
+        a->fs.hold.cfg = hold.cfg;
+    }
 
     uint32_t design = (uint32_t)P(a, MFLC_PARAM_DESIGN);
-    if (design == MFLC_DESIGN_D1_SWINGUP) {
-        a->axes[0] = (disc_axis_t){P(a, MFLC_PARAM_D1_X_MIN), P(a, MFLC_PARAM_D1_X_MAX), P(a, MFLC_PARAM_D1_X_STEP)};
-        a->axes[1] = (disc_axis_t){P(a, MFLC_PARAM_D1_W_MIN), P(a, MFLC_PARAM_D1_W_MAX), P(a, MFLC_PARAM_D1_W_STEP)};
-        a->axes[2] = (disc_axis_t){P(a, MFLC_PARAM_D1_DX_MIN), P(a, MFLC_PARAM_D1_DX_MAX), P(a, MFLC_PARAM_D1_DX_STEP)};
-        if ((rc = disc_state_count(a->axes, 2, &a->n_states)) < 0 || (rc = disc_axis_bins(&a->axes[2], &a->n_actions)) < 0 ||
-            (rc = disc_hash(a->axes, 2, &a->axes[2], 1, &a->disc_hash)) < 0) {
-            return rc;
-        }
-        qtable_config_t qc;
-        memset(&qc, 0, sizeof qc);
-        qc.table_id = 0;
-        qc.kind = QTABLE_KIND_DENSE;
-        qc.frac_bits = (uint8_t)P(a, MFLC_PARAM_FRAC_BITS);
-        qc.n_states = a->n_states;
-        qc.n_actions = (uint16_t)a->n_actions;
-        qc.initial_value = 0;
-        qc.disc_hash = a->disc_hash;
-        qc.slot[0] = slot_ptr(0, 0);
-        qc.slot[1] = slot_ptr(0, 1);
-        qc.slot_bytes = APP_SLOT_BYTES;
-        if ((rc = qtable_init(&a->store[0], &qc)) < 0) {
-            return rc;
-        }
-        a->n_tables = 1;
-
-        d1_config_t dc;
-        memset(&dc, 0, sizeof dc);
-        dc.swing_pd = pd_cfg(P(a, MFLC_PARAM_D1_SWING_KP), P(a, MFLC_PARAM_D1_SWING_KD), vlim);
-        dc.pole_pd = pd_cfg(P(a, MFLC_PARAM_D1_POLE_KP), P(a, MFLC_PARAM_D1_POLE_KD), vlim);
-        dc.cart_pd = pd_cfg(P(a, MFLC_PARAM_D1_CART_KP), P(a, MFLC_PARAM_D1_CART_KD), vlim);
-        dc.init_pd = pd_cfg(P(a, MFLC_PARAM_D1_INIT_KP), P(a, MFLC_PARAM_D1_INIT_KD), vlim);
-        dc.init_damp = P(a, MFLC_PARAM_D1_INIT_DAMP);
-        dc.capture_angle = P(a, MFLC_PARAM_D1_CAPTURE);
-        dc.release_angle = P(a, MFLC_PARAM_D1_RELEASE);
-        dc.inverted_hold_ticks = (uint32_t)P(a, MFLC_PARAM_D1_HOLD_TICKS);
-        dc.max_renewals = (uint32_t)P(a, MFLC_PARAM_D1_MAX_RENEWALS);
-        dc.x_home = 0;
-        dc.home_tol = P(a, MFLC_PARAM_D1_HOME_TOL);
-        dc.home_v_tol = P(a, MFLC_PARAM_D1_HOME_V_TOL);
-        dc.home_omega_tol = P(a, MFLC_PARAM_D1_HOME_W_TOL);
-        dc.renew = (uint8_t)P(a, MFLC_PARAM_D1_RENEW);
-        dc.reach_tol = P(a, MFLC_PARAM_D1_REACH_TOL);
-        dc.max_ticks = (uint32_t)P(a, MFLC_PARAM_D1_MAX_TICKS);
-        dc.v_min = -vlim;
-        dc.v_max = vlim;
-        if ((rc = d1_init(&a->d1, &dc)) < 0) {
-            return rc;
-        }
-    } else {
+    a->design = design_for(design);
+    if (a->design == NULL) {
         return MFLC_ERR_ARG;
+    }
+    if ((rc = a->design->configure(a)) < 0) {
+        return rc;
     }
     a->configured = true;
     return MFLC_OK;
@@ -231,12 +294,11 @@ static int configure(app_t *a)
 /* Re-reads the controller parameters without touching the tables (gains may change between episodes). */
 static int reconfigure_controllers(app_t *a)
 {
-    qtable_store_t saved[APP_MAX_TABLES];
+    a->keep_tables = true;
     uint8_t n = a->n_tables;
-    memcpy(saved, a->store, sizeof saved);
     int rc = configure(a);
-    memcpy(a->store, saved, sizeof saved);
     a->n_tables = n;
+    a->keep_tables = false;
     return rc;
 }
 
@@ -249,162 +311,6 @@ void app_init(app_t *a)
     }
     a->mode = MFLC_MODE_IDLE;
     (void)configure(a);
-}
-
-/* ------------------------------------------------------------------------------------------ D1 tick */
-
-static void d1_reset_episode(app_t *a)
-{
-    d1_reset(&a->d1);
-    a->have_prev = false;
-    a->peak_q16 = 0;
-    a->renewals = 0;
-    a->in_constraint = false;
-    a->d1_prev_section = D1_SWING;
-}
-
-/* Emits an EXPERIENCE record for the previous decision (next_action 0xFFFF: terminal). */
-static void send_experience(app_t *a, const d1_sensors_t *s, const mflc_hil_cart_t *in, uint32_t next_state,
-                            uint16_t next_action, uint8_t events, uint8_t section)
-{
-    if (!a->have_prev || P(a, MFLC_PARAM_EXPERIENCE) == 0) {
-        return;
-    }
-    (void)s;
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_EXPERIENCE;
-    mflc_experience_t *e = &a->out.u.experience;
-    e->tick = a->tick;
-    e->table_id = 0;
-    e->state = a->prev_state;
-    e->action = a->prev_action;
-    e->next_state = next_state;
-    e->next_action = next_action;
-    e->events = events;
-    e->raw[0] = in->x;
-    e->raw[1] = in->xdot;
-    e->raw[2] = in->theta;
-    e->raw[3] = in->omega;
-    e->raw[4] = section;
-    e->raw[5] = to_raw16(a->peak_q16, 10000);
-    e->raw[6] = (int16_t)a->renewals;
-    e->raw_len = 7;
-    send(a);
-}
-
-static void tick_d1(app_t *a, const mflc_hil_cart_t *in)
-{
-    d1_sensors_t s;
-    s.x = from_raw(in->x, 10000);
-    s.v = from_raw(in->xdot, 1000);
-    s.theta = from_raw(in->theta, 10000);
-    s.omega = from_raw(in->omega, 1000);
-
-    failsafe_tick(&a->fs);
-    (void)failsafe_guard(&a->fs, s.x, s.theta);
-    bool running = a->mode == MFLC_MODE_LOCKSTEP || a->mode == MFLC_MODE_FREE_RUN;
-    uint8_t events = 0;
-
-    /* swing displacement from hanging: |pi - |theta|| */
-    q16_t disp = q16_abs(q16_sub(Q16_PI, q16_abs(s.theta)));
-    if (disp > a->peak_q16) {
-        a->peak_q16 = disp;
-    }
-
-    /* direct constraint and learning range: an encounter sends the control to initialisation */
-    q16_t half = a->axes[0].step / 2;
-    bool out_range = s.x < q16_sub(a->axes[0].min, half) || s.x > q16_add(a->axes[0].max, half);
-    bool hit = s.x <= P(a, MFLC_PARAM_D1_CX_MIN) || s.x >= P(a, MFLC_PARAM_D1_CX_MAX);
-    if ((hit || out_range) && !a->in_constraint) {
-        a->in_constraint = true;
-        events |= (uint8_t)((hit ? APP_EV_CART : 0u) | (out_range ? APP_EV_RANGE : 0u));
-        if (a->d1.section != D1_INIT) {
-            d1_request_init(&a->d1);
-        }
-    } else if (!hit && !out_range) {
-        a->in_constraint = false;
-    }
-
-    q16_t volts = 0;
-    int r = 0;
-    uint8_t section = 5;
-    if (running) {
-        r = d1_step(&a->d1, &s, &volts);
-        if (r < 0) {
-            volts = 0;
-            r = 0;
-        }
-        section = (uint8_t)(r & D1_SECTION_MASK);
-    }
-    uint8_t flags = 0;
-
-    if (running && a->n_tables > 0) {
-        uint32_t st = 0;
-        q16_t sv[2] = {s.x, s.omega};
-        if (disc_state_index(a->axes, 2, sv, &st) < 0) {
-            st = 0;
-        }
-        /* leaving the swing section ends the learning trajectory: terminal record */
-        if (a->d1_prev_section == D1_SWING && section != D1_SWING) {
-            uint8_t ev = (uint8_t)(events | APP_EV_END);
-            if (section == D1_INVERTED) {
-                ev |= APP_EV_SUCCESS;
-            } else if (!(events & (APP_EV_CART | APP_EV_RANGE))) {
-                ev |= APP_EV_RENEWALS;
-            }
-            send_experience(a, &s, in, st, 0xFFFFu, ev, section);
-            a->have_prev = false;
-            events = 0;
-        }
-        if (r & D1_FLAG_DECISION) {
-            uint32_t act = 0;
-            const int16_t *row = qtable_row(&a->store[0], st);
-            if (row == NULL || policy_step(&a->policy, row, a->n_actions, &act) < 0) {
-                act = a->n_actions / 2u;
-            }
-            q16_t dx = 0;
-            if (disc_axis_value(&a->axes[2], act, &dx) < 0) {
-                dx = 0;
-            }
-            d1_set_dx(&a->d1, dx);
-            send_experience(a, &s, in, st, (uint16_t)act, events, section);
-            a->have_prev = true;
-            a->prev_state = st;
-            a->prev_action = (uint16_t)act;
-            a->peak_q16 = disp;
-            a->renewals++;
-            a->decisions++;
-            flags |= 8u;
-        }
-        if (section != D1_SWING) {
-            a->renewals = 0;
-        }
-    }
-    a->d1_prev_section = section;
-
-    bool was_safe = failsafe_active(&a->fs);
-    volts = failsafe_output(&a->fs, volts, s.x, s.v);
-    if (was_safe || !running) {
-        if (!running) {
-            volts = 0;
-        }
-        section = was_safe ? 5u : section;
-    }
-    volts = failsafe_saturate(&a->fs, volts);
-    if (was_safe) {
-        flags |= 1u;
-    }
-    if (a->fs.reasons & FAILSAFE_REASON_GUARD) {
-        flags |= 2u;
-    }
-
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_ACT_CART;
-    a->out.u.act_cart.tick = in->tick;
-    a->out.u.act_cart.volts = to_raw16(volts, 100);
-    a->out.u.act_cart.section = section;
-    a->out.u.act_cart.flags = flags;
-    send(a);
 }
 
 /* Everything that happens at a tick boundary and after a tick: queued updates, swaps, events, telemetry. */
@@ -436,35 +342,40 @@ static void after_tick(app_t *a)
         t->tick = a->tick;
         t->episode = a->episode;
         t->mode = failsafe_active(&a->fs) ? (uint8_t)MFLC_MODE_SAFE : a->mode;
-        t->section = a->d1_prev_section;
+        t->section = a->section;
         t->table_version = id.version;
         t->table_crc32 = id.crc32;
         t->overruns = (uint16_t)failsafe_overruns(&a->fs);
         t->failsafes = (uint16_t)a->failsafes;
         t->rx_errors = (uint16_t)a->rx.errors;
         t->decisions = a->decisions;
-        send(a);
+        app_send(a);
     }
 }
 
-static void run_tick(app_t *a, const mflc_hil_cart_t *in)
+static void run_tick(app_t *a)
 {
     a->tick++;
-    tick_d1(a, in);
+    failsafe_tick(&a->fs);
+    bool running = a->configured && (a->mode == MFLC_MODE_LOCKSTEP || a->mode == MFLC_MODE_FREE_RUN);
+    if (a->design != NULL) {
+        a->design->tick(a, running);
+    }
     after_tick(a);
 }
 
 void app_timer_tick(app_t *a)
 {
-    if (a->mode != MFLC_MODE_FREE_RUN) {
-        /* lockstep/idle: the timer only counts link silence while idle is not running ticks */
+    /* free-running: ticks come from the port's timer and use the latest sensor frame; in lockstep only
+     * sensor frames tick, so the failsafe counts lockstep ticks */
+    if (a->mode != MFLC_MODE_FREE_RUN || a->design == NULL) {
         return;
     }
-    mflc_hil_cart_t in = a->cart_in;
     if (!a->have_sensors) {
-        memset(&in, 0, sizeof in);
+        memset(&a->sensor, 0, sizeof a->sensor);
+        a->sensor.id = a->design->sensor_msg;
     }
-    run_tick(a, &in);
+    run_tick(a);
 }
 
 /* ------------------------------------------------------------------------------------------ tables */
@@ -478,7 +389,7 @@ static void send_table_status(app_t *a, uint8_t table)
     if (table >= a->n_tables) {
         t->state = MFLC_TABLE_STATE_REJECTED;
         t->error = MFLC_ERROR_ARG;
-        send(a);
+        app_send(a);
         return;
     }
     qtable_store_t *st = &a->store[table];
@@ -514,7 +425,7 @@ static void send_table_status(app_t *a, uint8_t table)
         t->state = a->table_error[table] ? (uint8_t)MFLC_TABLE_STATE_REJECTED
                                          : (id.version ? (uint8_t)MFLC_TABLE_STATE_ACTIVE : (uint8_t)MFLC_TABLE_STATE_EMPTY);
     }
-    send(a);
+    app_send(a);
 }
 
 static void on_table_begin(app_t *a, const mflc_table_begin_t *b)
@@ -547,7 +458,8 @@ static void on_table_begin(app_t *a, const mflc_table_begin_t *b)
     }
     if (rc < 0) {
         a->table_error[b->table_id] = (uint8_t)proto_code(rc);
-        uint32_t detail = rc == MFLC_ERR_HASH ? a->disc_hash : (rc == MFLC_ERR_DIMS ? (a->n_states << 8) | a->n_actions : 0u);
+        uint32_t detail = rc == MFLC_ERR_HASH ? a->disc_hash[b->table_id]
+                          : (rc == MFLC_ERR_DIMS ? (a->n_states[b->table_id] << 8) | a->n_actions[b->table_id] : 0u);
         send_error(a, MFLC_MSG_TABLE_BEGIN, proto_code(rc), detail);
         return;
     }
@@ -618,7 +530,7 @@ static void on_table_read(app_t *a, const mflc_table_read_t *r)
     a->out.u.table_chunk.offset = r->offset;
     memcpy(a->out.u.table_chunk.data, (const uint8_t *)st->cfg.slot[st->active] + r->offset, r->length);
     a->out.u.table_chunk.data_len = r->length;
-    send(a);
+    app_send(a);
 }
 
 /* ------------------------------------------------------------------------------------------ dispatch */
@@ -632,7 +544,7 @@ static void send_param(app_t *a, int i)
     a->out.u.param_value.value = a->params[i];
     a->out.u.param_value.min = mflc_params[i].min;
     a->out.u.param_value.max = mflc_params[i].max;
-    send(a);
+    app_send(a);
 }
 
 static void on_param_set(app_t *a, const mflc_param_set_t *p)
@@ -683,7 +595,7 @@ static void on_mode(app_t *a, const mflc_mode_t *m)
         pcg32_seed(&a->policy.rng, m->seed, 54u);
     }
     if (a->mode == MFLC_MODE_IDLE && m->mode != MFLC_MODE_IDLE) {
-        d1_reset_episode(a);
+        a->design->reset(a);
     }
     a->mode = m->mode;
     send_heartbeat(a);
@@ -691,30 +603,18 @@ static void on_mode(app_t *a, const mflc_mode_t *m)
 
 static void on_episode(app_t *a, const mflc_episode_t *e)
 {
-    a->episode = e->episode;
-    if (e->command == 1u) {
-        d1_reset_episode(a);
-    } else if (e->command == 2u || e->command == 3u) {
-        /* the host ends the episode (e.g. a pendulum-tip constraint it detected): terminal record */
-        if (a->have_prev) {
-            mflc_hil_cart_t in = a->cart_in;
-            d1_sensors_t s;
-            memset(&s, 0, sizeof s);
-            uint32_t st = 0;
-            q16_t sv[2] = {from_raw(in.x, 10000), from_raw(in.omega, 1000)};
-            if (disc_state_index(a->axes, 2, sv, &st) < 0) {
-                st = 0;
-            }
-            uint8_t ev = (uint8_t)(APP_EV_END | (e->command == 3u ? APP_EV_TIP : 0u));
-            send_experience(a, &s, &in, st, 0xFFFFu, ev, a->d1_prev_section);
-            a->have_prev = false;
-        }
-        if (e->command == 3u) {
-            d1_request_init(&a->d1);
-        }
-    } else {
+    if (e->command < 1u || e->command > 3u || a->design == NULL) {
         send_error(a, MFLC_MSG_EPISODE, MFLC_ERROR_RANGE, e->command);
         return;
+    }
+    a->episode = e->episode;
+    a->episode_target[0] = e->target[0];
+    a->episode_target[1] = e->target[1];
+    if (e->command == 1u) {
+        a->design->reset(a);
+    } else {
+        /* the host ends the episode, or saw a constraint it alone can detect (the pendulum tip) */
+        a->design->end(a, e->command == 3u ? APP_EV_TIP : 0u);
     }
     send_heartbeat(a);
 }
@@ -741,7 +641,7 @@ static void handle(app_t *a)
         h->max_tables = APP_MAX_TABLES;
         h->table_capacity = APP_SLOT_BYTES;
         h->max_payload = MFLC_MAX_PAYLOAD;
-        send(a);
+        app_send(a);
         failsafe_link_alive(&a->fs);
         return;
     }
@@ -749,19 +649,24 @@ static void handle(app_t *a)
         send_error(a, m->id, MFLC_ERROR_VERSION, MFLC_SCHEMA_HASH);
         return;
     }
-    if (m->id != MFLC_MSG_HIL_CART) {
+    bool hil = m->id == MFLC_MSG_HIL_CART || m->id == MFLC_MSG_HIL_DRONE || m->id == MFLC_MSG_HIL_ROBOT;
+    if (!hil) {
         failsafe_link_alive(&a->fs);
+    }
+    if (hil) {
+        if (a->design == NULL || m->id != a->design->sensor_msg) {
+            send_error(a, m->id, MFLC_ERROR_STATE, a->design ? a->design->sensor_msg : 0u);
+            return;
+        }
+        a->sensor = *m;
+        a->have_sensors = true;
+        if (a->mode != MFLC_MODE_FREE_RUN) {
+            run_tick(a); /* lockstep: exactly one tick per sensor frame (IDLE answers with a safe output) */
+        }
+        return;
     }
     switch (m->id) {
     case MFLC_MSG_HEARTBEAT: send_heartbeat(a); break;
-    case MFLC_MSG_HIL_CART:
-        a->cart_in = m->u.hil_cart;
-        a->have_sensors = true;
-        if (a->mode == MFLC_MODE_LOCKSTEP || a->mode == MFLC_MODE_IDLE) {
-            mflc_hil_cart_t in = m->u.hil_cart;
-            run_tick(a, &in);
-        }
-        break;
     case MFLC_MSG_TABLE_BEGIN: on_table_begin(a, &m->u.table_begin); break;
     case MFLC_MSG_TABLE_CHUNK: on_table_chunk(a, &m->u.table_chunk); break;
     case MFLC_MSG_TABLE_COMMIT: on_table_commit(a, &m->u.table_commit); break;

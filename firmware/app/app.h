@@ -4,8 +4,8 @@
  * static instance and never returns. Everything the app does per received byte or per tick is bounded:
  * no heap, no floating point, no blocking except port_link_write().
  *
- * Tables per design (table ids, shapes and the raw experience fields are documented in firmware/app/README.md):
- *   D1_SWINGUP  table 0: Q(x, omega; dx), dense, 11 x 15 states x 9 actions by default (Table 2.4).
+ * Each design (D1, D2 lean, D2 drone, D3) lives in its own design_*.c behind the hooks of app_internal.h;
+ * its tables, raw experience fields and parameters are documented in firmware/app/README.md.
  */
 #ifndef MFLC_APP_H
 #define MFLC_APP_H
@@ -46,6 +46,21 @@ enum app_event {
     APP_EVT_VERSION_MISMATCH = 7,
 };
 
+typedef struct app_design app_design_t;
+
+/* D1 (chapter 2) state of the application: recognition, decisions and the experience bookkeeping. */
+typedef struct {
+    disc_axis_t axes[3];         /* x, omega (state), dx (action) */
+    d1_ctrl_t ctrl;
+    uint8_t prev_section;
+    bool have_prev;              /* a decision of this episode awaits its experience record */
+    uint32_t prev_state;
+    uint16_t prev_action;
+    q16_t peak;                  /* largest |pi - |theta|| since the previous decision [rad] */
+    uint16_t renewals;
+    bool in_constraint;          /* inside a constraint area (an encounter is reported once) */
+} app_d1_t;
+
 /* One firmware instance. */
 typedef struct {
     mflc_deframer_t rx;
@@ -59,33 +74,28 @@ typedef struct {
     uint32_t episode;
     uint32_t decisions;
     uint32_t failsafes;
-    uint16_t last_hil_tick;
     bool have_sensors;           /* a HIL frame was received (free-run uses the latest) */
-    mflc_hil_cart_t cart_in;     /* latest cart sensor frame */
+    mflc_msg_t sensor;           /* latest HIL sensor frame (its id selects the member) */
     bool configured;             /* stores and controllers built from the parameters */
+    bool keep_tables;            /* configure() keeps tables whose shape did not change */
+    const app_design_t *design;
+    uint8_t section;             /* control section of the last tick (telemetry) */
+    int16_t episode_target[2];   /* EPISODE.target [1e-3 m] */
 
     /* tables */
     qtable_store_t store[APP_MAX_TABLES];
     uint8_t n_tables;
     uint8_t table_error[APP_MAX_TABLES];
 
-    /* recognition and policy */
-    disc_axis_t axes[3];         /* D1: x, omega (state), dx (action) */
-    uint32_t n_states, n_actions;
-    uint32_t disc_hash;
+    uint32_t n_states[APP_MAX_TABLES], n_actions[APP_MAX_TABLES];
+    uint32_t disc_hash[APP_MAX_TABLES];
     policy_t policy;
-
-    /* D1 */
-    d1_ctrl_t d1;
-    uint8_t d1_prev_section;
-    bool have_prev;              /* a decision of this episode awaits its experience record */
-    uint32_t prev_state;
-    uint16_t prev_action;
-    int32_t peak_q16;            /* largest |pi - |theta|| since the previous decision [rad] */
-    uint16_t renewals;
-    bool in_constraint;          /* inside a constraint area (report an encounter once) */
-
     failsafe_t fs;
+
+    /* the running design's own state */
+    union {
+        app_d1_t d1;
+    } u;
 } app_t;
 
 /* Initialise an instance with the schema's default parameters (IDLE, unpaired). */

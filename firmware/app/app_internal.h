@@ -1,0 +1,48 @@
+/* app_internal.h - what the design modules (design_*.c) share with the application core (app.c). */
+#ifndef MFLC_APP_INTERNAL_H
+#define MFLC_APP_INTERNAL_H
+
+#include "app.h"
+
+/* One design's hooks. The core calls them; each runs in bounded time. */
+struct app_design {
+    uint8_t sensor_msg;                 /* MFLC_MSG_HIL_* this design ticks on */
+    int (*configure)(app_t *a);         /* axes, tables, controllers from the parameters; negative error */
+    void (*reset)(app_t *a);            /* start of an episode (EPISODE start, MODE from IDLE) */
+    void (*end)(app_t *a, uint8_t why); /* EPISODE end (why 0) or initialise (why APP_EV_TIP) */
+    void (*tick)(app_t *a, bool running); /* one control tick on a->sensor; sends the actuator frame */
+};
+
+const app_design_t *design_for(uint32_t design);
+extern const app_design_t app_design_d1;
+
+/* Parameter value by id (raw: Q16.16 for q16 parameters). */
+int32_t app_param(const app_t *a, uint16_t id);
+
+/* Raw HIL units -> Q16.16 SI: v * 65536 / div, rounded half away from zero, saturated. */
+q16_t app_from_raw(int32_t v, int32_t div);
+
+/* Q16.16 SI -> raw int16 units: v * mul / 65536, rounded half away from zero, saturated. */
+int16_t app_to_raw16(q16_t v, int32_t mul);
+
+/* PD configuration at 100 Hz with the derivative on the measured rate, output limited to +-lim. */
+pd_config_t app_pd_cfg(q16_t kp, q16_t kd, q16_t lim);
+
+/* (Re)initialises table `id` of the design as a dense table of n_states x n_actions with hash. */
+MFLC_WARN_UNUSED int app_table_init(app_t *a, unsigned id, uint8_t kind, uint32_t n_states, uint32_t n_actions,
+                                    uint32_t disc_hash);
+
+/* Encodes a->out and writes it to the link. */
+void app_send(app_t *a);
+
+/* Sends an EXPERIENCE record; raw has n int16 values (design-specific, firmware/app/README.md). */
+void app_send_experience(app_t *a, uint8_t table, uint32_t state, uint16_t action, uint32_t next_state,
+                         uint16_t next_action, uint8_t events, const int16_t *raw, uint16_t n);
+
+/* Selects an action from table `table`'s row of `state` with the configured policy (fallback: mid action). */
+uint32_t app_select(app_t *a, unsigned table, uint32_t state, uint32_t n_actions);
+
+/* Fills the common tail of an actuator frame: failsafe output, saturation and flag bits. */
+q16_t app_safe_output(app_t *a, q16_t u, q16_t x, q16_t v, bool running, uint8_t *flags);
+
+#endif /* MFLC_APP_INTERNAL_H */
