@@ -97,6 +97,7 @@ class D1Config:
     renewal_min_interval_s: float
     learning_policy: str
     eval_policy: str
+    eval_learning: bool  #: eq. 2.2 updates continue during the greedy (evaluation) phase
     roulette_floor: float
     roulette_power: int
     epsilon: float
@@ -463,7 +464,7 @@ class D1Runner:
                     iv.timeout = True
                     lr.update(s, a, d1_reward(cfg, iv, prev_swing), None)
                 break
-        return TrialResult(success, reason, policy, t0, self.t - t0, renewals, x_t, violations, tr)
+        return TrialResult(success, reason, policy, t0, self.t - t0, renewals, x_t, violations, trace=tr)
 
     def _hold(self, x_ref: float, hold_s: float, tr: list | None) -> tuple[str, bool]:
         """Inverted section for hold_s seconds about x_ref; success unless the pendulum falls or hits a constraint."""
@@ -576,7 +577,8 @@ def run_experiment(cfg: D1Config, plant: Plant, *, rng: np.random.Generator | No
         for k in range(n_total):
             policy = cfg.learning_policy if k < cfg.episodes_learning else cfg.eval_policy
             runner.reset_plant()  # seed 2.3.1.3: the simulation stops and restarts for each episode
-            res = runner.run_trial(policy, True, cfg.episode_time_limit_s, 10**9, cfg.success_hold_s)
+            learn = cfg.eval_learning or k < cfg.episodes_learning
+            res = runner.run_trial(policy, learn, cfg.episode_time_limit_s, 10**9, cfg.success_hold_s)
             trials.append(res)
             if progress is not None:
                 progress(k, res)
@@ -589,7 +591,8 @@ def run_experiment(cfg: D1Config, plant: Plant, *, rng: np.random.Generator | No
                 learning_done = True
             policy = cfg.eval_policy if learning_done else cfg.learning_policy
             remaining = cfg.total_time_s - runner.t
-            res = runner.run_trial(policy, True, min(cfg.episode_time_limit_s, remaining),
+            learn = cfg.eval_learning or not learning_done
+            res = runner.run_trial(policy, learn, min(cfg.episode_time_limit_s, remaining),
                                    cfg.downward_renewal_limit, cfg.success_hold_s)
             done, hits = runner.initialise(x0)
             res.init_violations = hits

@@ -79,6 +79,7 @@ _SCHEMA: list[tuple[str, str, str, Callable[[Any], bool] | None, str]] = [
     ("decision.min_interval_s", "renewal_min_interval_s", "num", _nonneg, "must be >= 0"),
     ("decision.learning_policy", "learning_policy", "str:roulette|epsilon|greedy", None, ""),
     ("decision.eval_policy", "eval_policy", "str:greedy|epsilon|roulette", None, ""),
+    ("decision.eval_learning", "eval_learning", "bool", None, ""),
     ("decision.roulette_floor", "roulette_floor", "num", _pos, "must be > 0"),
     ("decision.roulette_power", "roulette_power", "int", lambda v: 1 <= v <= 4, "must be 1..4"),
     ("decision.epsilon", "epsilon", "num", lambda v: 0 <= v <= 1, "must be in [0, 1]"),
