@@ -4,9 +4,10 @@ Usage:
     python tools/d1_research.py experiments/d1_subject1_constructed.toml [more.toml ...] [--plant fast|hil]
                                 [--max-trials N] [--json out.json] [--plot out.png]
 
-``--plant fast`` (default) is a lean pure-float copy of hil_sim's CartPendulum equations (eq. 2.7-2.8, motor
-force = k_v V - k_e xdot, RK4 with fewer substeps) with its parameters read from hil_sim's CartPendulumParams,
-so the full chapter 2 set runs in minutes; ``--plant hil`` runs the real hil_sim plant (slower).
+``--plant hil`` (default) runs the project's plant, hil_sim.plants.cart_pendulum.CartPendulum (constraints are
+detected by mflc.learning.d1 from the experiment file, not by the plant). ``--plant fast`` is the stand-in written
+before the plant existed: a lean pure-float copy of the same equations (eq. 2.7-2.8, motor force
+k_v V - k_e xdot, RK4 with 2 substeps) reading its constants from CartPendulumParams; it is ~3x faster.
 """
 
 from __future__ import annotations
@@ -163,7 +164,7 @@ def moving_rate(res: d1.RunSummary, window: int) -> np.ndarray:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("files", nargs="+")
-    ap.add_argument("--plant", choices=["fast", "hil"], default="fast")
+    ap.add_argument("--plant", choices=["fast", "hil"], default="hil")
     ap.add_argument("--max-trials", type=int, default=None)
     ap.add_argument("--seed", type=int, default=None, help="override the file's seed")
     ap.add_argument("--json", default=None)

@@ -112,6 +112,7 @@ class D1Config:
     learning_range_m: tuple[float, float]
     cart_interval_m: tuple[float, float] | None
     tip_boxes: tuple[tuple[float, float, float, float], ...]
+    target_guard_margin_m: float  #: 0 = off; else x_T is clipped inside the cart interval by this margin
     pole_length_m: float
     # schedule
     mode: str  # "episodes" (subject 1) or "continuous" (subjects 2, 3)
@@ -224,6 +225,17 @@ def out_of_learning_range(cfg: D1Config, x: float) -> bool:
     """Cart outside the learning range (subject 1 failure, seed 2.3.1.3)."""
     lo, hi = cfg.learning_range_m
     return not lo <= x <= hi
+
+
+def guard_target(cfg: D1Config, x_target: float) -> float:
+    """d1_guard_target: clip the substitute target inside the cart interval by target_guard_margin_m (0 = off)."""
+    m = cfg.target_guard_margin_m
+    if m <= 0.0 or cfg.cart_interval_m is None:
+        return x_target
+    lo, hi = cfg.cart_interval_m
+    lo += m
+    hi -= m
+    return lo if x_target < lo else (hi if x_target > hi else x_target)
 
 
 @dataclass
@@ -398,7 +410,7 @@ class D1Runner:
         tr: list | None = [] if self.trace else None
         s = rec.cluster(x, w)
         a = lr.select(s, policy)
-        x_t = x + float(rec.dx[a])
+        x_t = guard_target(cfg, x + float(rec.dx[a]))
         renewals = 1
         last_renewal_t = self.t
         iv = Interval(swing_max_rad=swing_angle(th))
@@ -455,7 +467,7 @@ class D1Runner:
                 iv = Interval(swing_max_rad=swing_angle(th))
                 s = s_next
                 a = lr.select(s, policy)
-                x_t = x + float(rec.dx[a])
+                x_t = guard_target(cfg, x + float(rec.dx[a]))
                 renewals += 1
                 last_renewal_t = self.t
             if self.t - t0 >= time_limit_s:

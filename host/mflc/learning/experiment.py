@@ -92,6 +92,7 @@ _SCHEMA: list[tuple[str, str, str, Callable[[Any], bool] | None, str]] = [
     ("constraints.learning_range_m", "learning_range_m", "pair", None, ""),
     ("constraints.cart_interval_m", "cart_interval_m", "pair?", None, ""),
     ("constraints.tip_boxes", "tip_boxes", "boxes", None, ""),
+    ("constraints.target_guard_margin_m", "target_guard_margin_m", "num", _nonneg, "must be >= 0"),
     ("plant.pole_length_m", "pole_length_m", "num", _pos, "must be > 0"),
     ("schedule.mode", "mode", "str:episodes|continuous", None, ""),
     ("schedule.episodes_learning", "episodes_learning", "int", _nonneg, "must be >= 0"),
