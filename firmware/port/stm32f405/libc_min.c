@@ -1,7 +1,10 @@
 /* libc_min.c - the four functions GCC may call even in freestanding code (the image links -nostdlib).
  *
- * Byte loops on purpose: small and obviously correct. This file is built with
- * -fno-tree-loop-distribute-patterns so GCC does not turn the loops back into calls to themselves.
+ * memcpy and memset work a word at a time, 16 bytes per loop pass, once the destination is aligned: the
+ * application clears and copies whole message unions (hundreds of bytes) on every control tick, and a byte
+ * loop made them the largest item of the per-tick instruction count (docs/BENCHMARKS.md). memmove and
+ * memcmp stay byte loops. This file is built with -fno-tree-loop-distribute-patterns so GCC does not turn
+ * the loops back into calls to themselves.
  */
 #include <stddef.h>
 #include <stdint.h>
@@ -11,10 +14,25 @@ void *memcpy(void *restrict dst, const void *restrict src, size_t n)
 {
     uint8_t *d = dst;
     const uint8_t *s = src;
-    /* word copy when both are aligned: tables are copied in bulk */
-    if ((((uintptr_t)d | (uintptr_t)s) & 3u) == 0) {
-        for (; n >= 4; n -= 4, d += 4, s += 4)
-            *(uint32_t *)(void *)d = *(const uint32_t *)(const void *)s;
+    if (n >= 8u && (((uintptr_t)d ^ (uintptr_t)s) & 3u) == 0) {
+        /* same alignment: bytes up to a word boundary, then words */
+        while (((uintptr_t)d & 3u) != 0) {
+            *d++ = *s++;
+            n--;
+        }
+        uint32_t *dw = (uint32_t *)(void *)d;
+        const uint32_t *sw = (const uint32_t *)(const void *)s;
+        for (; n >= 16u; n -= 16u, dw += 4, sw += 4) {
+            uint32_t a = sw[0], b = sw[1], c = sw[2], e = sw[3];
+            dw[0] = a;
+            dw[1] = b;
+            dw[2] = c;
+            dw[3] = e;
+        }
+        for (; n >= 4u; n -= 4u)
+            *dw++ = *sw++;
+        d = (uint8_t *)dw;
+        s = (const uint8_t *)sw;
     }
     while (n--)
         *d++ = *s++;
@@ -42,6 +60,23 @@ void *memmove(void *dst, const void *src, size_t n)
 void *memset(void *dst, int c, size_t n)
 {
     uint8_t *d = dst;
+    if (n >= 8u) {
+        while (((uintptr_t)d & 3u) != 0) {
+            *d++ = (uint8_t)c;
+            n--;
+        }
+        uint32_t w = 0x01010101u * (uint8_t)c;
+        uint32_t *dw = (uint32_t *)(void *)d;
+        for (; n >= 16u; n -= 16u, dw += 4) {
+            dw[0] = w;
+            dw[1] = w;
+            dw[2] = w;
+            dw[3] = w;
+        }
+        for (; n >= 4u; n -= 4u)
+            *dw++ = w;
+        d = (uint8_t *)dw;
+    }
     while (n--)
         *d++ = (uint8_t)c;
     return dst;

@@ -1,0 +1,146 @@
+"""Cortex-M4 instructions per lockstep control tick, per design, counted exactly in QEMU with a TCG plugin.
+
+Method (docs/BENCHMARKS.md): the image runs in qemu-system-arm -M netduinoplus2 WITHOUT -icount (so the
+guest's SysTick follows the host clock: 100 interrupts per wall second, not tens of thousands as with
+icount sleep=off) with tools/qemu_insn_plugin.c loaded; the plugin counts every executed instruction per
+translation block and writes the counts at exit. Two runs with identical set-up and N_A resp. N_B lockstep
+ticks give the instructions of N_B - N_A ticks as the difference, including everything the firmware does
+for them: USART RX interrupts, ring copy, deframing, CRC, decode, dispatch, the control tick, encoding,
+CRC, COBS and the polled transmission, the HEARTBEAT every 20 ticks and its reply, EXPERIENCE records,
+TELEMETRY. WFI sleep executes no instruction. The instructions of the SysTick interrupts that fall into
+the run (SysTick_Handler, app_timer_tick) are subtracted; the main-loop pass each one causes stays in
+(about 60 instructions per interrupt, fewer than 5 per tick).
+
+Workload: the D1 table of tests/python/test_qemu_lockstep.py, d1_renew = 2, d1_max_ticks = 3 (a decision
+with an EXPERIENCE record every 3rd tick: heavier than the seed's experiments), swing-section inputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common as C  # noqa: E402
+
+DESIGNS = ["D1_SWINGUP", "D2_LEAN", "D2_DRONE", "D3_ROBOT"]
+TARGET = 1500
+
+
+def symbols(elf: Path) -> tuple[list[int], list[tuple[int, int, str]]]:
+    out = subprocess.run(["arm-none-eabi-nm", "-S", "-n", "--defined-only", str(elf)], capture_output=True,
+                         text=True, check=True).stdout
+    syms = []
+    for line in out.splitlines():
+        parts = line.split()
+        if len(parts) == 4 and parts[2].lower() == "t":
+            addr, size = int(parts[0], 16) & ~1, int(parts[1], 16)
+            syms.append((addr, addr + size, parts[3]))
+    syms.sort()
+    return [s[0] for s in syms], syms
+
+
+def read_counts(path: Path) -> dict[int, int]:
+    per_addr: dict[int, int] = defaultdict(int)
+    with path.open() as f:
+        next(f)
+        for line in f:
+            parts = line.split()
+            c = int(parts[0])
+            for a in parts[1:]:
+                per_addr[int(a, 16)] += c
+    return per_addr
+
+
+def by_function(per_addr: dict[int, int], starts, syms) -> dict[str, int]:
+    out: dict[str, int] = defaultdict(int)
+    for a, c in per_addr.items():
+        i = bisect.bisect_right(starts, a) - 1
+        name = syms[i][2] if i >= 0 and a < syms[i][1] else f"?{a:x}"
+        out[name] += c
+    return out
+
+
+def qemu_run(design: str, n_ticks: int, idle_s: float, out: Path) -> str | None:
+    """One QEMU session with the counting plugin: set-up, n_ticks lockstep ticks, idle_s seconds idle."""
+    fw = C.open_session("qemu", icount=None, extra_args=("-plugin", f"{C.PLUGIN},outfile={out}"))
+    try:
+        why = C.try_design(fw, design)
+        if why:
+            return why
+        frames = C.sensor_frames(design, n_ticks)
+        C.run_ticks(fw, frames, getattr(C.M, C.SENSOR[design][1]))
+        if idle_s:
+            time.sleep(idle_s)
+        fw.heartbeat(0)
+        fw.wait_for(C.M.HeartbeatMsg, what="HEARTBEAT", keep=False)
+    finally:
+        C.stop_qemu(fw)
+    return None
+
+
+def measure(design: str, n_a: int, n_b: int, tmp: Path, starts, syms) -> dict:
+    files = {k: tmp / f"{design}_{k}.txt" for k in ("a", "b")}
+    why = qemu_run(design, n_a, 0.0, files["a"])
+    if why:
+        return {"skipped": why}
+    qemu_run(design, n_b, 0.0, files["b"])
+    counts = {k: read_counts(files[k]) for k in ("a", "b")}
+    f = {k: by_function(v, starts, syms) for k, v in counts.items()}
+    tot = {k: sum(v.values()) for k, v in f.items()}
+    entry = next(s[0] for s in syms if s[2] == "SysTick_Handler")
+    irq = {k: v.get(entry, 0) for k, v in counts.items()}  # interrupts taken = executions of its entry
+    # what only the 100 Hz timer runs (its handler and app_timer_tick) is subtracted exactly; the main-loop
+    # pass each SysTick interrupt causes (about 60 instructions, ~1 per 20 ticks here) stays in
+    timer = sum(f[k].get(name, 0) * (1 if k == "b" else -1) for k in ("a", "b")
+                for name in ("SysTick_Handler", "app_timer_tick"))
+    raw = tot["b"] - tot["a"]
+    per_tick = (raw - timer) / (n_b - n_a)
+    wake = timer / max(1, irq["b"] - irq["a"])
+    funcs = {name: (f["b"].get(name, 0) - f["a"].get(name, 0)) / (n_b - n_a) for name in set(f["a"]) | set(f["b"])}
+    top = sorted(((v, k) for k, v in funcs.items() if v > 0.5), reverse=True)
+    return {"per_tick": per_tick, "raw_per_tick": raw / (n_b - n_a), "systick_irqs": irq["b"] - irq["a"],
+            "wake_cost": wake, "top": [(k, round(v, 1)) for v, k in top[:25]]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--na", type=int, default=200)
+    ap.add_argument("--nb", type=int, default=1200)
+    ap.add_argument("--designs", nargs="*", default=DESIGNS)
+    ap.add_argument("--label", default="", help="tag stored with the figures (e.g. before/after)")
+    args = ap.parse_args(argv)
+    if not C.PLUGIN.exists():
+        print(f"insn_per_tick: {C.PLUGIN} not built (tools/build.sh builds it)")
+        return 0
+    starts, syms = symbols(C.STM32_ELF)
+    results, notes = [], []
+    with tempfile.TemporaryDirectory(prefix="mflc-insn-") as td:
+        for d in args.designs:
+            m = measure(d, args.na, args.nb, Path(td), starts, syms)
+            if "skipped" in m:
+                notes.append(f"{d}: skipped ({m['skipped']})")
+                print(f"  {d}: skipped ({m['skipped']})")
+                continue
+            results.append(C.result(f"{d} instructions per lockstep tick (incl. protocol)", round(m["per_tick"], 1),
+                                    "instructions", "qemu", design=d, target=TARGET, label=args.label,
+                                    uncorrected=round(m["raw_per_tick"], 1), systick_irqs=m["systick_irqs"],
+                                    systick_timer_insns_per_irq=round(m["wake_cost"], 1), ticks=args.nb - args.na,
+                                    per_function=m["top"]))
+            print(f"  {d}: {m['per_tick']:.1f} instructions/tick (uncorrected {m['raw_per_tick']:.1f}, "
+                  f"{m['systick_irqs']} SysTick irqs x {m['wake_cost']:.0f})")
+            for name, v in m["top"][:14]:
+                print(f"      {v:8.1f}  {name}")
+    p = C.write_result("insn_per_tick", results, notes)
+    print(f"wrote {p.relative_to(C.ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
