@@ -18,6 +18,12 @@ cmake -S firmware -B build/stm32 "${gen[@]}" -DCMAKE_TOOLCHAIN_FILE=firmware/cma
       -DMFLC_PORT=stm32f405 -DMFLC_FORBID_FLOAT=ON >/dev/null
 cmake --build build/stm32 -j "$jobs"
 
+# TCG plugin counting guest instructions (bench/insn_per_tick.py); QEMU loads it with -plugin
+if command -v gcc >/dev/null; then
+  mkdir -p build/tools
+  gcc -shared -fPIC -O2 -Wall -Wextra -Werror -o build/tools/libqemu_insn.so tools/qemu_insn_plugin.c
+fi
+
 if command -v clang >/dev/null; then
   mkdir -p build/fuzz
   clang -std=c11 -g -O1 -fsanitize=fuzzer,address,undefined -Ifirmware/core/proto \
