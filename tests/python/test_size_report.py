@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 
 from conftest import ROOT
 
@@ -11,6 +12,7 @@ from conftest import ROOT
 def _load():
     spec = importlib.util.spec_from_file_location("size_report", ROOT / "tools" / "size_report.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules["size_report"] = mod  # dataclasses look the module up
     spec.loader.exec_module(mod)
     return mod
 
