@@ -276,6 +276,45 @@ class FirmwareClient:
         st = self.wait_for(M.TableStatusMsg, what="TABLE_COMMIT")
         return st
 
+    def push_sparse_table(self, table_id: int, rows: dict[int, Iterable[int]], *, n_states: int, n_actions: int,
+                          version: int, disc_hash: int, default_value: int = 0, frac_bits: int = 12,
+                          max_rounds: int = 4) -> M.TableStatusMsg:
+        """Transfers a sparse table (kind 1, firmware/core/qtable.h) and commits it.
+
+        `rows` maps state index -> its n_actions int16 entries; every other state reads `default_value`.
+        The image is the records `state:u32 | q[n_actions]:i16 | zero pad to 4 bytes`, sorted by state.
+        Returns the final TABLE_STATUS; raises FirmwareRefused (e.g. NOSPACE beyond the slot's capacity).
+        """
+        stride = (4 + 2 * n_actions + 3) & ~3
+        image = bytearray()
+        for s in sorted(rows):
+            q = np.asarray(list(rows[s]), dtype="<i2")
+            if not 0 <= s < n_states or q.shape != (n_actions,):
+                raise TableError(f"sparse row {s}: state must be in [0, {n_states}) with {n_actions} entries")
+            rec = struct.pack("<I", s) + q.tobytes()
+            image += rec + bytes(stride - len(rec))
+        image = bytes(image)
+        crc = zlib.crc32(image) & 0xFFFFFFFF
+        self.send(M.TableBeginMsg(table_id=table_id, version=version, kind=1, n_states=n_states,
+                                  n_actions=n_actions, frac_bits=frac_bits, default_value=default_value,
+                                  n_records=len(rows), disc_hash=disc_hash, size=len(image), crc32=crc))
+        self.wait_for(M.TableStatusMsg, what="TABLE_BEGIN")
+        cs = M.TABLE_CHUNK_SIZE
+        n_chunks = -(-len(image) // cs)
+        todo = list(range(n_chunks))
+        for _ in range(max_rounds):
+            for c in todo:
+                self.send(M.TableChunkMsg(table_id=table_id, offset=c * cs, data=image[c * cs : (c + 1) * cs]),
+                          flush=False)
+            self.flush()
+            st = self.table_status(table_id)
+            if st.state != M.TableState.RECEIVING or st.missing == 0:
+                break
+            todo = [st.first_missing + i for i in range(len(st.bitmap) * 8) if st.bitmap[i // 8] >> (i % 8) & 1]
+            todo = [c for c in todo if c < n_chunks]
+        self.send(M.TableCommitMsg(table_id=table_id, version=version, crc32=crc))
+        return self.wait_for(M.TableStatusMsg, what="TABLE_COMMIT")
+
     def pull_table(self, table_id: int, n_states: int, n_actions: int) -> np.ndarray:
         """Reads the active dense table back with TABLE_READ."""
         size = 2 * n_states * n_actions
@@ -319,6 +358,56 @@ class FirmwareClient:
             if left <= 0:
                 raise LinkTimeoutError(f"lockstep: no ACT_CART for tick {want}")
             self._pump(left)
+
+    def step_hil(self, msg: M.Message, reply_type: type[M.Message], timeout: float | None = None,
+                 *, flush: bool = True) -> tuple[M.Message, list[M.ExperienceMsg]]:
+        """One lockstep tick of any design: sends the HIL sensor frame `msg` (its `tick` field is the tick
+        number), returns the `reply_type` actuator frame echoing that tick and the experience records emitted
+        during the tick. An actuator frame for another tick raises ProtocolError (skipped or duplicated tick)."""
+        want = msg.tick & 0xFFFF  # type: ignore[attr-defined]
+        self.send(msg, flush=flush)
+        exps: list[M.ExperienceMsg] = []
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while True:
+            while self._queue:
+                m = self._queue.popleft()
+                if isinstance(m, M.ExperienceMsg):
+                    exps.append(m)
+                elif isinstance(m, reply_type):
+                    if m.tick != want:  # type: ignore[attr-defined]
+                        raise ProtocolError(f"lockstep: {m.NAME} for tick {m.tick}, expected {want} "  # type: ignore[attr-defined]
+                                            "(skipped or duplicated tick)")
+                    return m, exps
+                elif isinstance(m, M.ErrorMsg):
+                    raise FirmwareRefused(m, msg.NAME)
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise LinkTimeoutError(f"lockstep: no {reply_type.NAME} for tick {want}")
+            self._pump(left)
+
+    def step_drone(self, tick: int, pos: tuple[float, float, float], vel: tuple[float, float, float],
+                   att: tuple[float, float, float], timeout: float | None = None
+                   ) -> tuple[M.ActDroneMsg, list[M.ExperienceMsg]]:
+        """One lockstep tick of the drone (HIL_DRONE -> ACT_DRONE); SI units in the schema's frame
+        (x east, y north, z up; m, m/s, rad)."""
+        msg = M.HilDroneMsg(tick=tick & 0xFFFF, pos=tuple(_sat16(v * 1e3) for v in pos),
+                            vel=tuple(_sat16(v * 1e3) for v in vel), att=tuple(_sat16(v * 1e4) for v in att))
+        return self.step_hil(msg, M.ActDroneMsg, timeout)  # type: ignore[return-value]
+
+    def step_robot(self, tick: int, x: float, y: float, heading: float, goal_dist: float, goal_bearing: float,
+                   obst_dist: float, obst_bearing: float, flags: int = 0, timeout: float | None = None
+                   ) -> tuple[M.ActRobotMsg, list[M.ExperienceMsg]]:
+        """One lockstep tick of the mobile robot (HIL_ROBOT -> ACT_ROBOT); SI units (m, rad)."""
+        msg = M.HilRobotMsg(tick=tick & 0xFFFF, x=_sat16(x * 1e3), y=_sat16(y * 1e3), heading=_sat16(heading * 1e4),
+                            goal_dist=_sat16(goal_dist * 1e3), goal_bearing=_sat16(goal_bearing * 1e4),
+                            obst_dist=_sat16(obst_dist * 1e3), obst_bearing=_sat16(obst_bearing * 1e4),
+                            flags=flags & 0xFF)
+        return self.step_hil(msg, M.ActRobotMsg, timeout)  # type: ignore[return-value]
+
+    def pump(self, timeout: float) -> bool:
+        """Reads what arrived within `timeout` s (one read) and queues it; True if anything arrived. For
+        callers that run their own loop (the real-time HIL bridge) together with drain()."""
+        return self._pump(timeout)
 
 
 def _sat16(v: float) -> int:

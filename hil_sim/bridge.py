@@ -1,0 +1,702 @@
+"""The HIL bridge: a simulated plant and the firmware, joined over the protocol as PX4 HITL does.
+
+Per control tick the bridge reads the plant, passes the reading through the sensor model, sends it as the
+design's HIL sensor frame, and applies the actuator frame the firmware answers with::
+
+    plant.observation() -> SensorModel -> HIL_CART  --link-->  firmware tick  --link-->  ACT_CART -> plant.step(volts)
+
+| bridge | plant | sensor frame | actuator frame | design |
+|---|---|---|---|---|
+| :class:`CartBridge` | :class:`~hil_sim.plants.cart_pendulum.CartPendulum` | HIL_CART | ACT_CART (volts) | D1, D2 lean |
+| :class:`RobotBridge` | :class:`~hil_sim.plants.robot.MobileRobot` | HIL_ROBOT | ACT_ROBOT (rotation, travel) | D3 |
+| :class:`DroneBridge` | :class:`~hil_sim.mavlink_vehicle.MavlinkVehicle` or an external SITL over MAVLink | HIL_DRONE | ACT_DRONE -> SET_ATTITUDE_TARGET | D2 drone |
+
+Two ways to run (docs/HIL.md):
+
+- **Lockstep** (:meth:`step`, :meth:`run_lockstep`): the firmware in LOCKSTEP mode ticks once per sensor
+  frame; the bridge keeps its own tick counter (16 bits on the wire, wrapping) and checks that every
+  actuator frame echoes it, so a skipped or duplicated tick raises :class:`~mflc.errors.ProtocolError`.
+  As fast as both sides go, and deterministic: same seeds, same trajectory.
+- **Real time** (:meth:`run_realtime`): the firmware in FREE_RUN mode ticks on its own 100 Hz timer with
+  the latest sensor frame; the bridge sends sensor frames at 100 Hz of wall-clock time (sleeping to an
+  absolute deadline minus ``spin_s``, then spinning), applies the latest actuator command, and measures
+  the jitter of the actuator frames' arrival (:class:`RealtimeStats`).
+
+Either way the bridge sends HEARTBEAT every ``heartbeat_every`` ticks (sensor frames do not count as host
+traffic for the firmware's failsafe; keep ``heartbeat_every`` below ``failsafe_ticks / 2``).
+``heartbeats = False`` stops them, to exercise the failsafe.
+
+The caller selects the firmware's design, tables and mode (``fw.set_mode(Mode.LOCKSTEP, ...)``) first;
+the bridge only moves frames.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mflc.errors import ConfigError, LinkTimeoutError, ProtocolError
+from mflc.link.client import FirmwareClient
+from mflc.protocol import messages as M
+
+from .plants.cart_pendulum import CartPendulum, wrap_angle
+from .plants.robot import MobileRobot, bearing_to, distance_to, nearest_obstacle
+from .sensors import SensorModel
+
+__all__ = [
+    "CartBridge",
+    "DroneBridge",
+    "LockstepStats",
+    "RealtimeStats",
+    "RobotBridge",
+    "StepResult",
+    "enu_from_ned",
+    "ned_from_enu",
+]
+
+TICK_S = 0.01  # the firmware's control period (100 Hz)
+
+
+@dataclass
+class StepResult:
+    """One lockstep tick: ``obs`` after the plant step, the actuator frame, the experience records and
+    ``info`` (tick, what was measured and applied, plant info, TEXT events)."""
+
+    obs: Any
+    act: M.Message
+    experiences: list[M.ExperienceMsg]
+    info: dict[str, Any]
+
+    def __iter__(self):  # (obs, act_msg, experiences, info) = bridge.step()
+        return iter((self.obs, self.act, self.experiences, self.info))
+
+
+@dataclass
+class LockstepStats:
+    """Summary of :meth:`run_lockstep`."""
+
+    ticks: int
+    wall_s: float
+    steps_per_s: float
+    experiences: int
+    failsafe_ticks: int  # ticks whose actuator frame had the failsafe flag
+    terminated: bool  # the plant ended the run (e.g. the cart hit the rail end)
+    texts: list[str] = field(default_factory=list)
+
+
+@dataclass
+class RealtimeStats:
+    """Summary of :meth:`run_realtime`. Times in milliseconds; jitter is ``|interval - 10 ms|`` between
+    consecutive actuator frames as they arrived at the bridge."""
+
+    seconds: float
+    sent: int  # sensor frames sent
+    received: int  # actuator frames received
+    answered: int  # distinct sensor ticks echoed by an actuator frame
+    repeated: int  # actuator frames echoing a tick already answered (firmware ticked twice on one frame)
+    unanswered: int  # sensor ticks no actuator frame echoed (firmware timer slower than ours)
+    interval_mean_ms: float
+    jitter_median_ms: float
+    jitter_p99_ms: float
+    jitter_max_ms: float
+    send_late_median_ms: float  # how late the bridge sent its frames after their deadlines
+    send_late_p99_ms: float
+    age_median_ms: float  # sensor frame sent -> first actuator frame echoing it
+    age_p99_ms: float
+    experiences: int
+    texts: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def _pct(values: Sequence[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else math.nan
+
+
+class _Bridge:
+    """What every bridge shares: the tick counter, heartbeats, TEXT capture, the lockstep and real-time loops."""
+
+    sensor_type: type[M.Message]
+    act_type: type[M.Message]
+
+    def __init__(self, fw: FirmwareClient, heartbeat_every: int = 20, start_tick: int = 0) -> None:
+        if heartbeat_every < 1:
+            raise ConfigError("heartbeat_every must be >= 1 tick")
+        self.fw = fw
+        self.heartbeat_every = heartbeat_every
+        self.heartbeats = True  # False: stop sending HEARTBEAT (the firmware's failsafe then engages)
+        self.tick = int(start_tick)  # number of the next tick (sent modulo 2^16)
+        self.ticks_run = 0
+        self.heartbeats_sent = 0
+        self._since_hb: int | None = None  # ticks since the last heartbeat (None: none sent yet)
+        self._texts: list[M.TextMsg] = []
+        prev = fw.on_text
+
+        def on_text(m: M.TextMsg) -> None:
+            self._texts.append(m)
+            if prev is not None:
+                prev(m)
+
+        fw.on_text = on_text
+
+    # ------------------------------------------------------------------ shared pieces
+    def _heartbeat_if_due(self) -> bool:
+        """Queues a HEARTBEAT (sent in the same write as the next sensor frame) when one is due."""
+        if not self.heartbeats:
+            self._since_hb = self.heartbeat_every if self._since_hb is None else self._since_hb + 1
+            return False
+        if self._since_hb is None or self._since_hb + 1 >= self.heartbeat_every:
+            self.fw.send(M.HeartbeatMsg(tick=self.tick & 0xFFFFFFFF, mode=0, flags=0), flush=False)
+            self._since_hb = 0
+            self.heartbeats_sent += 1
+            return True
+        self._since_hb += 1
+        return False
+
+    def _take_texts(self) -> list[M.TextMsg]:
+        t, self._texts = self._texts, []
+        return t
+
+    def _sync(self) -> None:
+        """Barrier: everything the firmware sent before now is received and dropped (frames of a free run)."""
+        self.fw.get_param("failsafe_ticks")
+        self.fw.drain((self.act_type, M.ExperienceMsg, M.HeartbeatMsg))
+
+    def step(self) -> StepResult:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def run_lockstep(self, n_ticks: int, callback: Callable[[StepResult], bool | None] | None = None,
+                     *, stop_on_terminated: bool = True) -> LockstepStats:
+        """Runs ``n_ticks`` lockstep ticks (fewer if the plant terminates, or ``callback(result)`` returns
+        True). Returns the figures of the run."""
+        t0 = time.perf_counter()
+        n = n_exp = n_fs = 0
+        texts: list[str] = []
+        terminated = False
+        for _ in range(n_ticks):
+            r = self.step()
+            n += 1
+            n_exp += len(r.experiences)
+            n_fs += bool(r.info["failsafe"])
+            texts += [t.text.decode(errors="replace") if isinstance(t.text, (bytes, bytearray)) else str(t.text)
+                      for t in r.info["texts"]]
+            stop = callback(r) if callback is not None else None
+            if r.info.get("terminated") and stop_on_terminated:
+                terminated = True
+                break
+            if stop:
+                break
+        wall = time.perf_counter() - t0
+        return LockstepStats(n, wall, n / wall if wall > 0 else math.inf, n_exp, n_fs, terminated, texts)
+
+    # ------------------------------------------------------------------ real time
+    def _rt_sensor_msg(self, tick: int) -> M.Message:  # pragma: no cover - per bridge
+        raise NotImplementedError
+
+    def _rt_apply(self, act: M.Message | None) -> None:  # pragma: no cover - per bridge
+        raise NotImplementedError
+
+    def run_realtime(self, seconds: float, *, policy: M.Policy = M.Policy.GREEDY, epsilon: float = 0.0,
+                     seed: int = 0, spin_s: float = 0.001, restore_mode: M.Mode = M.Mode.LOCKSTEP,
+                     callback: Callable[[int, M.Message | None], None] | None = None) -> RealtimeStats:
+        """Real-time HIL for ``seconds``: the firmware in FREE_RUN on its own 100 Hz timer, sensor frames at
+        100 Hz of wall-clock time, the latest actuator command applied each period. Puts the firmware in
+        ``restore_mode`` afterwards. ``callback(tick, latest_act)`` runs once per period (keep it short)."""
+        fw = self.fw
+        self._sync()
+        fw.set_mode(M.Mode.FREE_RUN, policy, epsilon=epsilon, seed=seed)
+        n = max(1, int(round(seconds / TICK_S)))
+        arrivals: list[float] = []
+        first_answer: dict[int, float] = {}
+        sent_at: dict[int, float] = {}
+        send_late: list[float] = []
+        received = repeated = n_exp = 0
+        last_tick: int | None = None
+        latest: M.Message | None = None
+        texts: list[str] = []
+        start_tick = self.tick
+
+        def collect() -> None:
+            nonlocal received, repeated, n_exp, last_tick, latest
+            now = time.perf_counter()
+            for m in fw.drain((self.act_type, M.ExperienceMsg)):
+                if isinstance(m, M.ExperienceMsg):
+                    n_exp += 1
+                    continue
+                received += 1
+                arrivals.append(now)
+                latest = m
+                t = m.tick  # type: ignore[attr-defined]
+                if t == last_tick:
+                    repeated += 1
+                last_tick = t
+                first_answer.setdefault(t, now)
+
+        t0 = time.perf_counter() + 0.005
+        try:
+            for k in range(n):
+                deadline = t0 + k * TICK_S
+                while True:  # sleep (woken by arriving frames) until deadline - spin_s, then spin
+                    left = deadline - time.perf_counter()
+                    if left <= 0:
+                        break
+                    fw.pump(left - spin_s if left > spin_s else 0.0)
+                    collect()
+                now = time.perf_counter()
+                send_late.append(now - deadline)
+                self._rt_apply(latest)
+                msg = self._rt_sensor_msg(self.tick)
+                self._heartbeat_if_due()
+                wire = self.tick & 0xFFFF
+                sent_at[wire] = time.perf_counter()
+                fw.send(msg)
+                if callback is not None:
+                    callback(self.tick, latest)
+                self.tick += 1
+                self.ticks_run += 1
+            end = time.perf_counter() + 0.03  # the answer to the last frame
+            while time.perf_counter() < end:
+                fw.pump(max(0.0, end - time.perf_counter()))
+                collect()
+        finally:
+            self.fw.drain((M.HeartbeatMsg,))
+            self.fw.set_mode(restore_mode)
+            self._sync()
+        texts = [t.text.decode(errors="replace") if isinstance(t.text, (bytes, bytearray)) else str(t.text)
+                 for t in self._take_texts()]
+        iv = np.diff(np.asarray(arrivals)) * 1e3 if len(arrivals) > 1 else np.zeros(0)
+        jit = np.abs(iv - TICK_S * 1e3)
+        ages = [(first_answer[t] - sent_at[t]) * 1e3 for t in first_answer if t in sent_at and first_answer[t] >= sent_at[t]]
+        answered = sum(1 for k in range(n) if ((start_tick + k) & 0xFFFF) in first_answer)
+        return RealtimeStats(
+            seconds=n * TICK_S, sent=n, received=received, answered=answered, repeated=repeated,
+            unanswered=n - answered, interval_mean_ms=float(iv.mean()) if iv.size else math.nan,
+            jitter_median_ms=_pct(jit, 50), jitter_p99_ms=_pct(jit, 99),
+            jitter_max_ms=float(jit.max()) if jit.size else math.nan,
+            send_late_median_ms=_pct([s * 1e3 for s in send_late], 50),
+            send_late_p99_ms=_pct([s * 1e3 for s in send_late], 99),
+            age_median_ms=_pct(ages, 50), age_p99_ms=_pct(ages, 99), experiences=n_exp, texts=texts)
+
+
+# ====================================================================================================== cart
+
+
+class CartBridge(_Bridge):
+    """Cart-pendulum (D1 swing-up, D2 lean) on HIL_CART / ACT_CART.
+
+    ``sensors`` (4 channels: x, xdot, theta, omega) adds latency, noise and quantisation to what the
+    firmware sees; the plant itself is deterministic. ``step()`` returns ``(obs, act, experiences, info)``
+    with ``obs`` the true observation after the plant step and ``info``: ``tick`` (wire tick),
+    ``measured`` (the values sent), ``volts`` (commanded), ``section``, ``failsafe`` (ACT flags bit0),
+    ``flags``, ``heartbeat`` (sent this tick), ``texts`` (TEXT events received), ``terminated``,
+    ``truncated`` and ``plant`` (the plant's info dict).
+    """
+
+    sensor_type = M.HilCartMsg
+    act_type = M.ActCartMsg
+
+    def __init__(self, plant: CartPendulum, fw: FirmwareClient, sensors: SensorModel | None = None,
+                 heartbeat_every: int = 20, *, start_tick: int = 0) -> None:
+        super().__init__(fw, heartbeat_every, start_tick)
+        if sensors is not None and sensors.n_channels != 4:
+            raise ConfigError(f"the cart sensor model needs 4 channels (x, xdot, theta, omega), not {sensors.n_channels}")
+        self.plant = plant
+        self.sensors = sensors
+        self.obs = plant.observation()
+        self.terminated = False
+
+    def _measure(self) -> np.ndarray:
+        m = self.sensors.apply(self.obs) if self.sensors is not None else np.asarray(self.obs, dtype=float)
+        m = np.array(m, dtype=float)
+        m[2] = wrap_angle(float(m[2]))  # noise may push the angle past +-pi
+        return m
+
+    def step(self) -> StepResult:
+        meas = self._measure()
+        hb = self._heartbeat_if_due()
+        act, exps = self.fw.step_cart(self.tick, float(meas[0]), float(meas[1]), float(meas[2]), float(meas[3]))
+        volts = act.volts * 0.01
+        obs, _, terminated, truncated, pinfo = self.plant.step(volts)
+        self.obs = obs
+        self.terminated = terminated
+        info = {"tick": act.tick, "measured": meas, "volts": volts, "section": act.section, "flags": act.flags,
+                "failsafe": bool(act.flags & 1), "heartbeat": hb, "texts": self._take_texts(),
+                "terminated": terminated, "truncated": truncated, "plant": pinfo}
+        self.tick += 1
+        self.ticks_run += 1
+        return StepResult(obs, act, exps, info)
+
+    def _rt_sensor_msg(self, tick: int) -> M.Message:
+        m = self._measure()
+        return M.HilCartMsg(tick=tick & 0xFFFF, x=_sat16(m[0] * 1e4), xdot=_sat16(m[1] * 1e3),
+                            theta=_sat16(m[2] * 1e4), omega=_sat16(m[3] * 1e3))
+
+    def _rt_apply(self, act: M.Message | None) -> None:
+        volts = act.volts * 0.01 if act is not None else 0.0  # type: ignore[attr-defined]
+        self.obs, _, self.terminated, _, _ = self.plant.step(volts)
+
+
+def _sat16(v: float) -> int:
+    if not math.isfinite(v):
+        return 32767 if v > 0 else -32768 if v < 0 else 0
+    r = int(round(v))
+    return -32768 if r < -32768 else 32767 if r > 32767 else r
+
+
+# ====================================================================================================== robot
+
+
+class RobotBridge(_Bridge):
+    """Mobile robot (D3) on HIL_ROBOT / ACT_ROBOT.
+
+    The firmware decides (rotation, travel) actions; an ACT_ROBOT with flags bit3 starts one, which the
+    bridge executes over the following ticks (turn on the spot, then drive straight, within the robot's
+    speed and acceleration limits, through :meth:`MobileRobot.step_tick`). HIL_ROBOT carries the tracked
+    pose (the plant's noisy :class:`~hil_sim.plants.robot.KinectTracker`; a dropout repeats the last
+    fix, and ``sensors`` may add latency/quantisation on [x, y, heading]), the goal's distance and bearing
+    and the nearest obstacle's clearance and bearing, computed from the *tracked* pose as the real rig
+    would; flags bit0 "previous command done", bit1 "collision". ACT flags bit0 (failsafe) stops the robot.
+    An obstacle contact ends the command being executed.
+    """
+
+    sensor_type = M.HilRobotMsg
+    act_type = M.ActRobotMsg
+
+    def __init__(self, plant: MobileRobot, fw: FirmwareClient, goal: Sequence[float],
+                 sensors: SensorModel | None = None, heartbeat_every: int = 20, *, start_tick: int = 0) -> None:
+        super().__init__(fw, heartbeat_every, start_tick)
+        if sensors is not None and sensors.n_channels != 3:
+            raise ConfigError("the robot sensor model needs 3 channels (x, y, heading)")
+        self.plant = plant
+        self.sensors = sensors
+        self.goal = (float(goal[0]), float(goal[1]))
+        self.obs = plant.observation()
+        fix = plant.tracker.measure(plant.pose)
+        self.tracked = np.asarray(fix if fix is not None else self.obs, dtype=float)
+        self.command: tuple[float, float] | None = None  # (rotation, travel) being executed
+        self._rotated = 0.0
+        self._travelled = 0.0
+        self.collision = False
+        self.terminated = False
+        self.commands = 0
+
+    def hil_frame(self) -> M.HilRobotMsg:
+        """The sensor frame for this tick, from the tracked pose."""
+        pose = self.sensors.apply(self.tracked) if self.sensors is not None else self.tracked
+        pose = (float(pose[0]), float(pose[1]), wrap_angle(float(pose[2])))
+        ob = nearest_obstacle(pose, self.plant.field, self.plant.params.body_radius_m)
+        flags = (1 if self.command is None else 0) | (2 if self.collision else 0)
+        return M.HilRobotMsg(
+            tick=self.tick & 0xFFFF, x=_sat16(pose[0] * 1e3), y=_sat16(pose[1] * 1e3), heading=_sat16(pose[2] * 1e4),
+            goal_dist=_sat16(distance_to(pose, self.goal) * 1e3), goal_bearing=_sat16(bearing_to(pose, self.goal) * 1e4),
+            obst_dist=_sat16(max(ob.clearance_m, 0.0) * 1e3), obst_bearing=_sat16(ob.bearing_rad * 1e4), flags=flags)
+
+    def _speed(self, remaining: float, v_max: float, a_max: float) -> float:
+        """Speed command for this tick: the fastest v from which the robot still stops within `remaining`,
+        moving v h this tick and then braking by a_max h per tick (v h / 2 + v^2 / (2 a_max) <= remaining),
+        and never past the end in one tick."""
+        h = self.plant.params.dt_s
+        v_stop = a_max * (math.sqrt(0.25 * h * h + 2.0 * remaining / a_max) - 0.5 * h)
+        return min(v_max, v_stop, remaining / h)
+
+    def _apply(self, act: M.ActRobotMsg) -> dict[str, Any]:
+        p = self.plant.params
+        if act.flags & 1:  # failsafe: stop
+            self.command = None
+        elif act.flags & 8:
+            travel = max(0.0, act.travel * 1e-3)
+            self.command = (act.rotation * 1e-4, travel)
+            self._rotated = self._travelled = 0.0
+            self.commands += 1
+        v = w = 0.0
+        rotating = False
+        if self.command is not None:
+            rot, travel = self.command
+            left_rot = abs(rot) - self._rotated
+            if left_rot > p.angle_tolerance_rad:
+                rotating = True
+                w = math.copysign(self._speed(left_rot, p.max_turn_rate_radps, p.max_angular_accel_radps2), rot)
+            elif travel - self._travelled > p.position_tolerance_m:
+                v = self._speed(travel - self._travelled, p.max_speed_mps, p.max_accel_mps2)
+            else:
+                self.command = None
+        x0, y0, h0 = (float(q) for q in self.plant.pose)
+        obs, _, terminated, truncated, info = self.plant.step_tick(v, w)
+        if rotating:
+            self._rotated += abs(float(self.plant.pose[2]) - h0)
+        else:
+            self._travelled += math.hypot(float(self.plant.pose[0]) - x0, float(self.plant.pose[1]) - y0)
+        if self.command is not None:
+            rot, travel = self.command
+            if abs(rot) - self._rotated <= p.angle_tolerance_rad and travel - self._travelled <= p.position_tolerance_m:
+                self.command = None  # done: the next frame says so
+        self.collision = bool(info["collision"])
+        if self.collision:
+            self.command = None
+        if info["tracked"] is not None:
+            self.tracked = np.asarray(info["tracked"], dtype=float)
+        self.obs = obs
+        self.terminated = terminated
+        info["truncated"] = truncated
+        return info
+
+    def step(self) -> StepResult:
+        msg = self.hil_frame()
+        hb = self._heartbeat_if_due()
+        act, exps = self.fw.step_hil(msg, M.ActRobotMsg)
+        pinfo = self._apply(act)  # type: ignore[arg-type]
+        info = {"tick": act.tick, "measured": msg, "rotation": act.rotation * 1e-4, "travel": act.travel * 1e-3,  # type: ignore[attr-defined]
+                "flags": act.flags, "failsafe": bool(act.flags & 1), "new_command": bool(act.flags & 8),  # type: ignore[attr-defined]
+                "heartbeat": hb, "texts": self._take_texts(), "terminated": self.terminated,
+                "truncated": pinfo["truncated"], "plant": pinfo}
+        self.tick += 1
+        self.ticks_run += 1
+        return StepResult(self.obs, act, exps, info)
+
+    def _rt_sensor_msg(self, tick: int) -> M.Message:
+        return self.hil_frame()
+
+    def _rt_apply(self, act: M.Message | None) -> None:
+        if act is None:
+            act = M.ActRobotMsg(tick=0, rotation=0, travel=0, flags=0)
+        elif getattr(self, "_rt_last_act_tick", None) == act.tick:  # type: ignore[attr-defined]
+            act = M.ActRobotMsg(tick=act.tick, rotation=act.rotation, travel=act.travel, flags=act.flags & ~8)  # type: ignore[attr-defined]
+        self._rt_last_act_tick = act.tick  # type: ignore[attr-defined]
+        self._apply(act)  # type: ignore[arg-type]
+
+
+# ====================================================================================================== drone
+
+
+def enu_from_ned(pos: Sequence[float], vel: Sequence[float], att: Sequence[float]
+                 ) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
+    """MAVLink local NED position/velocity and FRD Euler attitude -> the HIL_DRONE frame: x east, y north,
+    z up, and the attitude of the FLU body in ENU (roll as FRD, pitch negated: positive = nose down,
+    yaw = pi/2 - NED yaw, counter-clockwise from east), as ROS REP 103 / MAVROS convert it."""
+    p = (float(pos[1]), float(pos[0]), -float(pos[2]))
+    v = (float(vel[1]), float(vel[0]), -float(vel[2]))
+    a = (float(att[0]), -float(att[1]), wrap_angle(math.pi / 2 - float(att[2])))
+    return p, v, a
+
+
+def ned_from_enu(att: Sequence[float]) -> tuple[float, float, float]:
+    """Target attitude in the HIL_DRONE frame (FLU roll, pitch, ENU yaw) -> MAVLink FRD/NED Euler angles."""
+    return float(att[0]), -float(att[1]), wrap_angle(math.pi / 2 - float(att[2]))
+
+
+def _quat_from_euler(roll: float, pitch: float, yaw: float) -> list[float]:
+    """Aerospace Z-Y-X Euler angles -> quaternion (w, x, y, z), as SET_ATTITUDE_TARGET carries it."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy]
+
+
+class DroneBridge(_Bridge):
+    """The drone (D2, seed 3.3) on HIL_DRONE / ACT_DRONE, through MAVLink.
+
+    ``vehicle`` is either the built-in :class:`~hil_sim.mavlink_vehicle.MavlinkVehicle` (lockstep: the
+    bridge calls its ``step()`` once per tick, so a run is deterministic) or the connection URL of an
+    external PX4 / ArduPilot SITL (``udpin:0.0.0.0:14540``; real time only, :meth:`run_realtime`).
+
+    Each tick the firmware's target angles (ACT_DRONE ``att``) become a MAVLink SET_ATTITUDE_TARGET,
+    encoded and decoded through the MAVLink 2 wire format (for the built-in vehicle) or sent on the
+    link (external). The vehicle's LOCAL_POSITION_NED and ATTITUDE (for the built-in vehicle its
+    ``pose()``, the same data) go back as HIL_DRONE; ``sensors`` (9 channels: pos, vel, att) adds noise.
+
+    ``frame``: ``"ned"`` (default) passes the MAVLink local frame through (x north, y east, z down;
+    MAVLink Euler angles), which is what the firmware's D2 drone gains are written for
+    (``d2d_x_kp``: "+pitch accelerates -x"); ``"enu"`` converts to x east, y north, z up with FLU
+    attitude (:func:`enu_from_ned`), the frame MESSAGES.md names for HIL_DRONE.
+
+    ``thrust``: ``"hold"`` (default) treats ACT_DRONE ``thrust`` as the hover value of a vehicle that
+    holds its altitude (the design's ``d2d_thrust`` doc): the built-in vehicle gets the throttle-ignore
+    bit (its altitude hold), an external SITL a thrust from the bridge's own altitude hold at
+    ``hold_altitude_m`` around that hover value; ``"direct"`` sends the firmware's thrust as is.
+    """
+
+    sensor_type = M.HilDroneMsg
+    act_type = M.ActDroneMsg
+
+    def __init__(self, vehicle: Any, fw: FirmwareClient, sensors: SensorModel | None = None,
+                 heartbeat_every: int = 20, *, start_tick: int = 0, hold_altitude_m: float = 1.0,
+                 hover_thrust: float = 0.5, system_id: int = 255, component_id: int = 190,
+                 connect_timeout_s: float = 30.0, frame: str = "ned", thrust: str = "hold") -> None:
+        super().__init__(fw, heartbeat_every, start_tick)
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink.dialects.v20 import common as mavlink2
+
+        if sensors is not None and sensors.n_channels != 9:
+            raise ConfigError("the drone sensor model needs 9 channels (pos, vel, att)")
+        if frame not in ("ned", "enu") or thrust not in ("hold", "direct"):
+            raise ConfigError(f"frame must be 'ned' or 'enu' and thrust 'hold' or 'direct', not {frame!r}, {thrust!r}")
+        self.frame = frame
+        self.thrust_mode = thrust
+        self._mav2 = mavlink2
+        self.sensors = sensors
+        self.hold_altitude_m = float(hold_altitude_m)
+        self.hover_thrust = float(hover_thrust)
+        self._enc = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._dec = mavlink2.MAVLink(None)
+        self.terminated = False
+        self.setpoints_sent = 0
+        if isinstance(vehicle, str):
+            from pymavlink import mavutil
+
+            self.vehicle = None
+            self.conn = mavutil.mavlink_connection(vehicle, source_system=system_id, source_component=component_id)
+            hb = self.conn.wait_heartbeat(timeout=connect_timeout_s)
+            if hb is None:
+                raise LinkTimeoutError(f"no MAVLink HEARTBEAT on {vehicle!r} within {connect_timeout_s} s "
+                                       "(is the SITL running and sending to this port?)")
+            self.target = (self.conn.target_system, self.conn.target_component or 1)
+            self.autopilot = hb.autopilot
+            for mid in (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE):
+                self.conn.mav.command_long_send(*self.target, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid,
+                                                int(TICK_S * 1e6), 0, 0, 0, 0, 0)
+            self._state = {"pos": (0.0, 0.0, 0.0), "vel": (0.0, 0.0, 0.0), "att": (0.0, 0.0, 0.0)}
+            self._have = set()
+        else:
+            self.vehicle = vehicle
+            self.conn = None
+            self.target = (vehicle.system_id, vehicle.component_id)
+            self.autopilot = mavlink2.MAV_AUTOPILOT_PX4
+        self.pose = None if self.vehicle is None else self.vehicle.pose()
+
+    # ------------------------------------------------------------------ MAVLink out
+    def _through_wire(self, msg: Any) -> Any:
+        return self._dec.decode(bytearray(msg.pack(self._enc)))
+
+    def _send(self, msg: Any) -> None:
+        if self.conn is not None:
+            self.conn.mav.send(msg)
+        else:
+            self.vehicle.handle_message(self._through_wire(msg))
+
+    def attitude_target(self, act: M.ActDroneMsg | None) -> Any:
+        """The SET_ATTITUDE_TARGET message for an actuator frame (None: level, current yaw, hold the altitude)."""
+        mv = self._mav2
+        if act is None:
+            roll, pitch, yaw = 0.0, 0.0, self._ned_yaw()
+            hover = self.hover_thrust
+        else:
+            att = tuple(v * 1e-4 for v in act.att)
+            roll, pitch, yaw = ned_from_enu(att) if self.frame == "enu" else att
+            hover = act.thrust / 65535.0 if act.thrust else self.hover_thrust
+        mask = mv.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE | mv.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE \
+            | mv.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+        thrust = hover
+        if self.thrust_mode == "hold" or act is None:
+            if self.conn is None:
+                mask |= mv.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE  # the built-in vehicle holds the altitude
+            else:
+                thrust = self._altitude_hold_thrust(hover)
+        t_ms = int((self.vehicle.time_s if self.vehicle is not None else time.monotonic()) * 1000) & 0xFFFFFFFF
+        return mv.MAVLink_set_attitude_target_message(t_ms, self.target[0], self.target[1], mask,
+                                                      _quat_from_euler(roll, pitch, yaw), 0.0, 0.0, 0.0, thrust)
+
+    def _ned_yaw(self) -> float:
+        if self.vehicle is not None:
+            return float(self.vehicle.pose().attitude[2])
+        return float(self._state["att"][2])
+
+    def _altitude_hold_thrust(self, hover: float) -> float:
+        """Normalised thrust for an external SITL: hover + PD on the height error (NED z is down)."""
+        z_up = -self._state["pos"][2]
+        vz_up = -self._state["vel"][2]
+        t = hover + 0.15 * (self.hold_altitude_m - z_up) - 0.1 * vz_up
+        return min(max(t, 0.05), 0.95)
+
+    def set_mode_offboard(self) -> None:
+        """Sends a level set point and switches the vehicle to offboard (PX4) / GUIDED (ArduPilot)."""
+        mv = self._mav2
+        self._send(self.attitude_target(None))
+        if self.autopilot == mv.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            p1, p2 = mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4  # GUIDED
+        else:
+            p1, p2 = mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6  # PX4 main mode OFFBOARD
+        self._send(mv.MAVLink_command_long_message(self.target[0], self.target[1], mv.MAV_CMD_DO_SET_MODE, 0,
+                                                   p1, p2, 0, 0, 0, 0, 0))
+
+    def arm(self) -> None:
+        mv = self._mav2
+        self._send(mv.MAVLink_command_long_message(self.target[0], self.target[1],
+                                                   mv.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+
+    # ------------------------------------------------------------------ MAVLink in
+    def _read_external(self) -> None:
+        mv = self._mav2
+        while True:
+            m = self.conn.recv_match(blocking=False)
+            if m is None:
+                return
+            t = m.get_type()
+            if t == "LOCAL_POSITION_NED":
+                self._state["pos"] = (m.x, m.y, m.z)
+                self._state["vel"] = (m.vx, m.vy, m.vz)
+                self._have.add(mv.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+            elif t == "ATTITUDE":
+                self._state["att"] = (m.roll, m.pitch, m.yaw)
+                self._have.add(mv.MAVLINK_MSG_ID_ATTITUDE)
+
+    def _state_ned(self) -> tuple[Sequence[float], Sequence[float], Sequence[float]]:
+        if self.vehicle is not None:
+            p = self.pose
+            return p.position_ned, p.velocity_ned, p.attitude
+        return self._state["pos"], self._state["vel"], self._state["att"]
+
+    def hil_frame(self) -> M.HilDroneMsg:
+        """The sensor frame for this tick from the vehicle's latest position and attitude."""
+        pos, vel, att = self._state_ned()
+        if self.frame == "enu":
+            pos, vel, att = enu_from_ned(pos, vel, att)
+        v = np.array([*pos, *vel, *att], dtype=float)
+        if self.sensors is not None:
+            v = self.sensors.apply(v)
+        return M.HilDroneMsg(tick=self.tick & 0xFFFF, pos=tuple(_sat16(q * 1e3) for q in v[0:3]),
+                             vel=tuple(_sat16(q * 1e3) for q in v[3:6]),
+                             att=tuple(_sat16(wrap_angle(float(q)) * 1e4) for q in v[6:9]))
+
+    def step(self) -> StepResult:
+        """One lockstep tick with the built-in vehicle: HIL_DRONE -> ACT_DRONE -> SET_ATTITUDE_TARGET ->
+        ``vehicle.step()`` (10 ms)."""
+        if self.vehicle is None:
+            raise ConfigError("an external SITL runs in real time: use run_realtime()")
+        msg = self.hil_frame()
+        hb = self._heartbeat_if_due()
+        act, exps = self.fw.step_hil(msg, M.ActDroneMsg)
+        self._send(self.attitude_target(act))  # type: ignore[arg-type]
+        self.setpoints_sent += 1
+        self.pose = self.vehicle.step()
+        self.terminated = bool(self.pose.collision or self.pose.out_of_range)
+        info = {"tick": act.tick, "measured": msg, "att": tuple(v * 1e-4 for v in act.att),  # type: ignore[attr-defined]
+                "thrust": act.thrust / 65535.0, "flags": act.flags, "failsafe": bool(act.flags & 1),  # type: ignore[attr-defined]
+                "heartbeat": hb, "texts": self._take_texts(), "terminated": self.terminated, "truncated": False,
+                "mode": self.pose.mode, "pose": self.pose}
+        self.tick += 1
+        self.ticks_run += 1
+        return StepResult(self.pose, act, exps, info)
+
+    def _rt_sensor_msg(self, tick: int) -> M.Message:
+        return self.hil_frame()
+
+    def _rt_apply(self, act: M.Message | None) -> None:
+        if self.conn is not None:
+            self._read_external()
+        self._send(self.attitude_target(act))  # type: ignore[arg-type]
+        self.setpoints_sent += 1
+        if self.vehicle is not None:  # built-in vehicle in real time: stepped by the bridge's 100 Hz loop
+            self.pose = self.vehicle.step()
+            self.terminated = bool(self.pose.collision or self.pose.out_of_range)
+
+    def close(self) -> None:
+        if self.conn is not None:
+            self.conn.close()
