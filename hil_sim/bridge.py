@@ -612,7 +612,9 @@ class DroneBridge(_Bridge):
         """Normalised thrust for an external SITL: hover + PD on the height error (NED z is down)."""
         z_up = -self._state["pos"][2]
         vz_up = -self._state["vel"][2]
-        t = hover + 0.15 * (self.hold_altitude_m - z_up) - 0.1 * vz_up
+        roll, pitch = self._state["att"][0], self._state["att"][1]
+        tilt = max(math.cos(roll) * math.cos(pitch), 0.7)  # the vertical share of the thrust
+        t = (hover + 0.15 * (self.hold_altitude_m - z_up) - 0.1 * vz_up) / tilt
         return min(max(t, 0.05), 0.95)
 
     def set_mode_offboard(self) -> None:

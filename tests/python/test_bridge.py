@@ -15,6 +15,7 @@ import json
 import math
 import os
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -342,3 +343,42 @@ def test_drone_lockstep_with_the_firmware_is_deterministic(native_fw):
     assert math.hypot(*a[-1][3][:2]) > 0.2  # the angles moved the vehicle
     b, _ = run()
     assert a == b
+
+
+@pytest.mark.mavlink
+def test_drone_realtime_against_a_sitl_over_udp(native_fw):
+    """The external-SITL path: the built-in vehicle runs on its own in real time and the bridge only has
+    its MAVLink URL (as with PX4: udpin), firmware in FREE_RUN."""
+    import socket
+
+    from hil_sim.mavlink_vehicle import MavlinkVehicle
+    from hil_sim.plants.quadrotor import Quadrotor
+
+    _design_or_skip(native_fw, "D2_DRONE")
+    native_fw.episode(1, 1, target=(6.0, 4.0))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    v = MavlinkVehicle(Quadrotor(seed=1, bounds_m=10.0), f"udpout:127.0.0.1:{port}")
+    v.reset(options={"position": (0.0, 0.0), "altitude_m": 1.0})
+    v.start()
+    b = None
+    try:
+        b = DroneBridge(f"udpin:127.0.0.1:{port}", native_fw, connect_timeout_s=10)
+        for _ in range(20):  # PX4 wants set points streaming before it accepts offboard
+            b._read_external()
+            b._send(b.attitude_target(None))
+            time.sleep(0.01)
+        b.set_mode_offboard()
+        st = b.run_realtime(2.0, policy=M.Policy.ROULETTE, seed=3)
+        print(f"\ndrone over MAVLink, real time: {st.as_dict()}")
+        assert st.received > 0 and b.setpoints_sent == st.sent
+        pose = v.pose()
+        assert pose.mode == "OFFBOARD" and pose.armed
+        assert pose.altitude_m == pytest.approx(1.0, abs=0.3)  # the bridge's altitude hold
+        assert b._have  # LOCAL_POSITION_NED / ATTITUDE arrived
+    finally:
+        if b is not None:
+            b.close()
+        v.close()
+
