@@ -3,13 +3,20 @@
 
 #include <string.h>
 
+/* CRC-16/MCRF4XX by table: crc = (crc >> 8) ^ T[(crc ^ b) & 0xFF], T[i] = the X.25 accumulate of byte i into
+ * crc 0 (tmp = i; tmp ^= tmp << 4; T[i] = tmp << 8 ^ tmp << 3 ^ tmp >> 4), the same function as the bitwise
+ * form (tmp depends only on b ^ lo(crc), and the rest is linear), in about half the instructions per byte. */
+#define X25(i) ((uint16_t)(((uint16_t)(uint8_t)((i) ^ ((i) << 4)) << 8) ^ ((uint16_t)(uint8_t)((i) ^ ((i) << 4)) << 3) ^ \
+                           ((uint16_t)(uint8_t)((i) ^ ((i) << 4)) >> 4)))
+#define X25_4(i) X25(i), X25((i) + 1), X25((i) + 2), X25((i) + 3)
+#define X25_16(i) X25_4(i), X25_4((i) + 4), X25_4((i) + 8), X25_4((i) + 12)
+#define X25_64(i) X25_16(i), X25_16((i) + 16), X25_16((i) + 32), X25_16((i) + 48)
+static const uint16_t k_crc16[256] = {X25_64(0), X25_64(64), X25_64(128), X25_64(192)};
+
 uint16_t mflc_crc16_update(uint16_t crc, const uint8_t *data, size_t len)
 {
     for (size_t i = 0; i < len; i++) {
-        /* X.25 accumulate: tmp = b ^ lo(crc); tmp ^= tmp << 4; crc = hi(crc) ^ tmp<<8 ^ tmp<<3 ^ tmp>>4 */
-        uint8_t tmp = (uint8_t)(data[i] ^ (uint8_t)(crc & 0xFFu));
-        tmp = (uint8_t)(tmp ^ (uint8_t)(tmp << 4));
-        crc = (uint16_t)((crc >> 8) ^ ((uint16_t)tmp << 8) ^ ((uint16_t)tmp << 3) ^ ((uint16_t)tmp >> 4));
+        crc = (uint16_t)((crc >> 8) ^ k_crc16[(uint8_t)(crc ^ data[i])]);
     }
     return crc;
 }
@@ -59,12 +66,13 @@ int mflc_frame_encode(const mflc_msg_t *msg, uint8_t *out, size_t cap)
     return (int)o;
 }
 
-int mflc_frame_decode(uint8_t *buf, size_t len, mflc_msg_t *out)
+/* COBS-decodes src[0..len) into dst (dst == src allowed: the write index never overtakes the read index).
+ * Returns the decoded length or -MFLC_ERROR_COBS. Byte loops: blocks are short in this protocol. */
+static int cobs_decode(uint8_t *dst, const uint8_t *src, size_t len)
 {
-    /* In-place COBS decode: the write index never overtakes the read index. */
     size_t r = 0, w = 0;
     while (r < len) {
-        uint8_t code = buf[r++];
+        uint8_t code = src[r++];
         if (code == 0) {
             return -MFLC_ERROR_COBS;
         }
@@ -72,28 +80,54 @@ int mflc_frame_decode(uint8_t *buf, size_t len, mflc_msg_t *out)
         if (n > len - r) {
             return -MFLC_ERROR_COBS;
         }
-        memmove(&buf[w], &buf[r], n);
-        w += n;
-        r += n;
+        for (size_t e = r + n; r < e;) {
+            dst[w++] = src[r++];
+        }
         if (code != 0xFFu && r < len) {
-            buf[w++] = 0;
+            dst[w++] = 0;
         }
     }
+    return (int)w;
+}
+
+/* Length, id, CRC (with the message's crc_extra) and payload decode of a COBS-decoded frame raw[0..w). */
+static int frame_finish(const uint8_t *raw, size_t w, mflc_msg_t *out)
+{
     if (w < 3u) {
         return -MFLC_ERROR_LENGTH;
     }
-    const mflc_msg_info_t *info = mflc_msg_info(buf[0]);
+    const mflc_msg_info_t *info = mflc_msg_info(raw[0]);
     if (info == NULL) {
         return -MFLC_ERROR_UNKNOWN_MSG;
     }
     size_t plen = w - 3u;
-    uint16_t crc = mflc_crc16_update(0xFFFFu, buf, w - 2u);
+    uint16_t crc = mflc_crc16_update(0xFFFFu, raw, w - 2u);
     crc = mflc_crc16_update(crc, &info->crc_extra, 1);
-    uint16_t got = (uint16_t)(buf[w - 2u] | ((uint16_t)buf[w - 1u] << 8));
+    uint16_t got = (uint16_t)(raw[w - 2u] | ((uint16_t)raw[w - 1u] << 8));
     if (crc != got) {
         return -MFLC_ERROR_CRC;
     }
-    return mflc_decode_payload(buf[0], &buf[1], plen, out);
+    return mflc_decode_payload(raw[0], &raw[1], plen, out);
+}
+
+int mflc_frame_decode(uint8_t *buf, size_t len, mflc_msg_t *out)
+{
+    /* In place. */
+    int w = cobs_decode(buf, buf, len);
+    if (w < 0) {
+        return w;
+    }
+    return frame_finish(buf, (size_t)w, out);
+}
+
+/* Decodes d->buf[from..from+len) into d->scratch, leaving d->buf intact for resynchronisation. */
+static int decode_run(mflc_deframer_t *d, size_t from, size_t len, mflc_msg_t *out)
+{
+    int w = cobs_decode(d->scratch, &d->buf[from], len);
+    if (w < 0) {
+        return w;
+    }
+    return frame_finish(d->scratch, (size_t)w, out);
 }
 
 void mflc_deframer_init(mflc_deframer_t *d)
@@ -120,10 +154,8 @@ static int resync_decode(mflc_deframer_t *d, size_t n, mflc_msg_t *out)
             j += d->buf[j];
         }
         if (j == n) {
-            size_t len = n - k;
-            memcpy(d->scratch, &d->buf[k], len);
             tries++;
-            if (mflc_frame_decode(d->scratch, len, out) == 0) {
+            if (decode_run(d, k, n - k, out) == 0) {
                 return 0;
             }
         }
@@ -154,8 +186,7 @@ int mflc_deframer_push(mflc_deframer_t *d, uint8_t byte, mflc_msg_t *out)
     }
     int rc = -MFLC_ERROR_OVERSIZE;
     if (!over) {
-        memcpy(d->scratch, d->buf, len);
-        rc = mflc_frame_decode(d->scratch, len, out);
+        rc = decode_run(d, 0, len, out);
         if (rc < 0 && len > 3u && resync_decode(d, len, out) == 0) {
             d->resyncs++;
             rc = 0;
