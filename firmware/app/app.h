@@ -34,6 +34,7 @@
 #define APP_EV_COLLISION 0x10u    /* obstacle collision */
 #define APP_EV_END 0x20u          /* terminal record: no next action */
 #define APP_EV_RENEWALS 0x40u     /* swing ended by the renewal limit without capture */
+#define APP_EV_OVER_SPEED 0x80u   /* D1: over speed seen during the decision interval */
 
 /* Text event codes (TEXT.code). */
 enum app_event {
@@ -44,21 +45,14 @@ enum app_event {
     APP_EVT_TABLE_SWAPPED = 5,
     APP_EVT_OVERRUN = 6,
     APP_EVT_VERSION_MISMATCH = 7,
+    APP_EVT_D1_INIT_TIMEOUT = 8, /* D1: initialisation exceeded d1_init_ticks, operator reset needed */
 };
 
 typedef struct app_design app_design_t;
 
-/* D1 (chapter 2) state of the application: recognition, decisions and the experience bookkeeping. */
+/* D1 (chapter 2) state of the application: the trial state machine of control.h (firmware/app/design_d1.c). */
 typedef struct {
-    disc_axis_t axes[3];         /* x, omega (state), dx (action) */
     d1_ctrl_t ctrl;
-    uint8_t prev_section;
-    bool have_prev;              /* a decision of this episode awaits its experience record */
-    uint32_t prev_state;
-    uint16_t prev_action;
-    q16_t peak;                  /* largest |pi - |theta|| since the previous decision [rad] */
-    uint16_t renewals;
-    bool in_constraint;          /* inside a constraint area (an encounter is reported once) */
 } app_d1_t;
 
 /* One firmware instance. */

@@ -1,67 +1,144 @@
 /* design_d1.c - D1 (chapter 2): substitute-target swing-up of the cart-pendulum through the firmware.
  *
- * Table 0 is the knowledge Q(s, dx), s = (x, omega) on the grid of Table 2.4 (parameters d1_x_*, d1_w_*),
- * dx on d1_dx_*. Each tick: sensors -> constraint check -> d1_step (control.h) -> on a decision request,
- * recognise s, select dx with the policy, x_T = x + dx (eq. 2.1), and stream the experience of the previous
- * decision. Leaving the swing section ends the learning trajectory with a terminal record (success when
- * it entered the inverted section). Raw experience fields (int16): x [1e-4 m], xdot [1e-3 m/s],
- * theta [1e-4 rad], omega [1e-3 rad/s] at this tick, section, peak swing displacement |pi - |theta||
- * since the previous decision [1e-4 rad], renewals in this swing.
+ * The firmware acts, the host learns. The trial state machine of control.h (the fixed-point twin of
+ * host/mflc/learning/d1.py: D1Runner.run_trial / _hold / initialise) runs every tick on the HIL_CART frame;
+ * decisions select from table 0 (Q(s, dx), int16 Q3.12, s = ix * 15 + iw on the Table 2.4 grid of
+ * d1_x_* / d1_w_*, dx on d1_dx_*) with the policy and seed of MODE. The host computes every reward and
+ * sends Q_UPDATEs, which the table store applies at the next tick boundary.
+ *
+ * EXPERIENCE CONTRACT (table_id 0; also firmware/app/README.md, section D1)
+ * -------------------------------------------------------------------------
+ * Renewal record: at every knowledge renewal except a trial's first decision:
+ *     state = s of the previous decision, action = a, next_state = s' recognised now, next_action = a' just
+ *     selected, events = bit7 if an over-speed was seen during the interval, raw[7] = 0.
+ * Terminal record: when a trial ends: next_action = 0xFFFF, events bit5 (END) plus
+ *     bit0 success (captured and held d1_hold_ticks), bit1 cart constraint, bit2 tip constraint,
+ *     bit3 out of the learning range, bit6 renewal limit reached (the reference bootstraps from next_state
+ *     then), bit7 over speed in the interval; next_state = the state recognised at that tick; raw[7] says why:
+ *     1 inverted (success), 2 constraint (cart/tip, swing or hold), 3 range, 4 renewals, 5 time (d1_trial_ticks,
+ *     or EPISODE end from the host), 6 fell during the hold (|theta| > d1_fall_angle).
+ * raw int16 (11 values): [0] x [1e-4 m], [1] xdot [1e-3 m/s], [2] theta [1e-4 rad], [3] omega [1e-3 rad/s]
+ *     of this tick's frame, [4] section after the event (0 wait, 1 swing, 2 inverted, 3 init), [5] swing_max
+ *     of the interval (max of pi - |theta| since the decision (s, a), the decision tick included) [1e-4 rad],
+ *     [6] decisions taken in this trial (a renewal record counts a'), [7] reason (above), [8] x_T of the
+ *     decision (s, a) [1e-4 m], [9] trial number, low 16 bits (1 = the first since MODE left IDLE),
+ *     [10] swing angle at the trial's first decision [1e-4 rad] (the host's initial "previous swing").
+ * The host's reward: d1_reward(cfg, Interval(swing_max=raw[5]/1e4, over_speed=bit7, captured=bit0,
+ *     constraint=bits1|2|3, timeout=bit6 or (reason 5 and reward_timeout != 0)), prev_swing); reason 6
+ *     (fell) is reward_over_speed * r; then eq. 2.2 with s' = next_state for renewals and bit6, none
+ *     (terminal) otherwise (bootstrap_terminal = false); prev_swing starts at raw[10] and follows
+ *     swing_reference after each renewal record.
+ * Sequencing: d1_mode 0 (continuous): trial -> initialisation -> trial on its own (d1_renewal_limit applies);
+ *     d1_mode 1 (episodes): after the terminal record the firmware outputs 0 V with ACT_CART flags bit4 and
+ *     waits for EPISODE start; the host resets the plant and does not apply that tick's output.
+ *     Initialisation beyond d1_init_ticks: TEXT (code 8, APP_EVT_D1_INIT_TIMEOUT), 0 V, ACT_CART flags bit4
+ *     (operator reset needed) until EPISODE start; the host resets the plant to the initial state (no
+ *     EXPERIENCE: the trial's terminal record was already sent).
+ *     EPISODE end ends a running trial (terminal record, reason 5) and waits; EPISODE initialise ends it
+ *     as a tip constraint (bit2, reason 2) and initialises (continuous) or waits (episodes).
+ * ACT_CART: section as raw[4] (5 = failsafe), flags bit3 = a decision this tick, bit4 = waiting for
+ *     EPISODE start (episode over / operator reset needed).
  */
 #include <string.h>
 
 #include "app_internal.h"
 
 #define P(id) app_param(a, MFLC_PARAM_##id)
+#define D1_RAW_N 11u
+
+/* A packed parameter: two int16 values, raw = (lo & 0xFFFF) | (hi << 16). */
+static void unpack(int32_t v, int32_t *lo, int32_t *hi)
+{
+    int32_t l = (int32_t)((uint32_t)v & 0xFFFFu);
+    *lo = l >= 32768 ? l - 65536 : l;
+    *hi = v >> 16;
+}
 
 static int d1_configure(app_t *a)
 {
-    app_d1_t *d = &a->u.d1;
-    q16_t vlim = P(V_LIMIT);
-    int rc;
-    d->axes[0] = (disc_axis_t){P(D1_X_MIN), P(D1_X_MAX), P(D1_X_STEP)};
-    d->axes[1] = (disc_axis_t){P(D1_W_MIN), P(D1_W_MAX), P(D1_W_STEP)};
-    d->axes[2] = (disc_axis_t){P(D1_DX_MIN), P(D1_DX_MAX), P(D1_DX_STEP)};
+    d1_config_t k;
+    memset(&k, 0, sizeof k);
+    int32_t lo, hi;
+    k.x_axis = (disc_axis_t){P(D1_X_MIN), P(D1_X_MAX), P(D1_X_STEP)};
+    k.w_axis = (disc_axis_t){P(D1_W_MIN), P(D1_W_MAX), P(D1_W_STEP)};
+    k.dx_axis = (disc_axis_t){P(D1_DX_MIN), P(D1_DX_MAX), P(D1_DX_STEP)};
+    disc_axis_t st[2] = {k.x_axis, k.w_axis};
     uint32_t ns, na, h;
-    if ((rc = disc_state_count(d->axes, 2, &ns)) < 0 || (rc = disc_axis_bins(&d->axes[2], &na)) < 0 ||
-        (rc = disc_hash(d->axes, 2, &d->axes[2], 1, &h)) < 0) {
+    int rc;
+    if ((rc = disc_state_count(st, 2, &ns)) < 0 || (rc = disc_axis_bins(&k.dx_axis, &na)) < 0 ||
+        (rc = disc_hash(st, 2, &k.dx_axis, 1, &h)) < 0) {
         return rc;
     }
     if ((rc = app_table_init(a, 0, QTABLE_KIND_DENSE, ns, na, h)) < 0) {
         return rc;
     }
-    d1_config_t dc;
-    memset(&dc, 0, sizeof dc);
-    dc.swing_pd = app_pd_cfg(P(D1_SWING_KP), P(D1_SWING_KD), vlim);
-    dc.pole_pd = app_pd_cfg(P(D1_POLE_KP), P(D1_POLE_KD), vlim);
-    dc.cart_pd = app_pd_cfg(P(D1_CART_KP), P(D1_CART_KD), vlim);
-    dc.init_pd = app_pd_cfg(P(D1_INIT_KP), P(D1_INIT_KD), vlim);
-    dc.init_damp = P(D1_INIT_DAMP);
-    dc.capture_angle = P(D1_CAPTURE);
-    dc.release_angle = P(D1_RELEASE);
-    dc.inverted_hold_ticks = (uint32_t)P(D1_HOLD_TICKS);
-    dc.max_renewals = (uint32_t)P(D1_MAX_RENEWALS);
-    dc.x_home = 0;
-    dc.home_tol = P(D1_HOME_TOL);
-    dc.home_v_tol = P(D1_HOME_V_TOL);
-    dc.home_omega_tol = P(D1_HOME_W_TOL);
-    dc.renew = (uint8_t)P(D1_RENEW);
-    dc.reach_tol = P(D1_REACH_TOL);
-    dc.max_ticks = (uint32_t)P(D1_MAX_TICKS);
-    dc.v_min = -vlim;
-    dc.v_max = vlim;
-    return d1_init(&d->ctrl, &dc);
-}
-
-static void d1_episode_reset(app_t *a)
-{
-    app_d1_t *d = &a->u.d1;
-    d1_reset(&d->ctrl);
-    d->have_prev = false;
-    d->peak = 0;
-    d->renewals = 0;
-    d->in_constraint = false;
-    d->prev_section = D1_SWING;
+    k.v_limit = P(V_LIMIT);
+    k.swing_kp = P(D1_SWING_KP);
+    k.swing_kd = P(D1_SWING_KD);
+    k.stab_k_theta = P(D1_STAB_K_THETA);
+    k.stab_k_omega = P(D1_STAB_K_OMEGA);
+    k.stab_k_x = P(D1_STAB_K_X);
+    k.stab_k_xdot = P(D1_STAB_K_XDOT);
+    k.init_kp = P(D1_INIT_KP);
+    k.init_kd = P(D1_INIT_KD);
+    k.init_att_w = P(D1_INIT_ATT_W);
+    k.init_att = P(D1_INIT_ATT);
+    unpack(P(D1_CAPTURE), &lo, &hi);
+    k.capture_angle = app_from_raw(lo, 1000);
+    k.capture_omega = app_from_raw(hi, 1000);
+    k.over_speed_angle = P(D1_OVER_SPEED_ANGLE);
+    k.fall_angle = P(D1_FALL_ANGLE);
+    k.transport_speed = P(D1_TRANSPORT_SPEED);
+    k.release_x = P(D1_RELEASE_X);
+    k.x0 = P(D1_X0);
+    unpack(P(D1_DONE_CART), &lo, &hi);
+    k.done_x = app_from_raw(lo, 1000);
+    k.done_xdot = app_from_raw(hi, 1000);
+    unpack(P(D1_DONE_POLE), &lo, &hi);
+    k.done_swing = app_from_raw(lo, 1000);
+    k.done_omega = app_from_raw(hi, 1000);
+    uint32_t rt = (uint32_t)P(D1_RENEW_TICKS);
+    k.renew_min_ticks = rt & 0xFFFFu;
+    k.renew_max_ticks = rt >> 16;
+    k.hold_ticks = (uint32_t)P(D1_HOLD_TICKS);
+    k.trial_ticks = (uint32_t)P(D1_TRIAL_TICKS);
+    k.renewal_limit = (uint32_t)P(D1_RENEWAL_LIMIT);
+    k.init_ticks = (uint32_t)P(D1_INIT_TICKS);
+    unpack(P(D1_LEARN_RANGE), &lo, &hi);
+    k.learn_min = app_from_raw(lo, 1000);
+    k.learn_max = app_from_raw(hi, 1000);
+    unpack(P(D1_CART_RANGE), &lo, &hi);
+    k.cart_on = lo < hi;
+    k.cart_min = app_from_raw(lo, 1000);
+    k.cart_max = app_from_raw(hi, 1000);
+    static const uint16_t box_ids[D1_MAX_BOXES][2] = {{MFLC_PARAM_D1_TIP1_X, MFLC_PARAM_D1_TIP1_Y},
+                                                      {MFLC_PARAM_D1_TIP2_X, MFLC_PARAM_D1_TIP2_Y}};
+    for (unsigned i = 0; i < D1_MAX_BOXES; i++) {
+        int32_t y0, y1;
+        unpack(app_param(a, box_ids[i][0]), &lo, &hi);
+        unpack(app_param(a, box_ids[i][1]), &y0, &y1);
+        if (lo < hi && y0 < y1) {
+            d1_box_t *b = &k.box[k.n_boxes++];
+            b->x0 = app_from_raw(lo, 1000);
+            b->x1 = app_from_raw(hi, 1000);
+            b->y0 = app_from_raw(y0, 1000);
+            b->y1 = app_from_raw(y1, 1000);
+        }
+    }
+    k.pole_length = P(D1_POLE_LENGTH);
+    k.mode = (uint8_t)P(D1_MODE);
+    if (a->keep_tables) {
+        /* a controller parameter changed while running: keep the trial state, take the new numbers */
+        d1_ctrl_t *c = &a->u.d1.ctrl;
+        d1_ctrl_t tmp;
+        if ((rc = d1_init(&tmp, &k)) < 0) return rc;
+        c->cfg = tmp.cfg;
+        c->n_x = tmp.n_x;
+        c->n_w = tmp.n_w;
+        c->n_actions = tmp.n_actions;
+        return MFLC_OK;
+    }
+    return d1_init(&a->u.d1.ctrl, &k);
 }
 
 static void d1_sensors(const mflc_hil_cart_t *in, d1_sensors_t *s)
@@ -72,113 +149,95 @@ static void d1_sensors(const mflc_hil_cart_t *in, d1_sensors_t *s)
     s->omega = app_from_raw(in->omega, 1000);
 }
 
-static uint32_t d1_state(const app_d1_t *d, const d1_sensors_t *s)
+/* MODE from IDLE: a fresh run (trial counter 0); EPISODE start: the next tick starts a trial. */
+static void d1_episode_reset(app_t *a)
 {
-    uint32_t st = 0;
-    q16_t sv[2] = {s->x, s->omega};
-    if (disc_state_index(d->axes, 2, sv, &st) < 0) {
-        st = 0;
+    if (a->mode == MFLC_MODE_IDLE) {
+        d1_reset(&a->u.d1.ctrl);
+    } else {
+        d1_start(&a->u.d1.ctrl);
     }
-    return st;
 }
 
-/* Experience of the previous decision ending in state st (next_action 0xFFFF: terminal). */
-static void d1_experience(app_t *a, const mflc_hil_cart_t *in, uint32_t st, uint16_t next_action, uint8_t events,
-                          uint8_t section)
+static void d1_send_record(app_t *a, const mflc_hil_cart_t *in, const d1_record_t *r)
 {
-    app_d1_t *d = &a->u.d1;
-    if (!d->have_prev) {
-        return;
-    }
-    int16_t raw[7] = {in->x, in->xdot, in->theta, in->omega, (int16_t)section, app_to_raw16(d->peak, 10000),
-                      (int16_t)d->renewals};
-    app_send_experience(a, 0, d->prev_state, d->prev_action, st, next_action, events, raw, 7);
+    int16_t raw[D1_RAW_N] = {in->x,
+                             in->xdot,
+                             in->theta,
+                             in->omega,
+                             (int16_t)r->section,
+                             app_to_raw16(r->swing_max, 10000),
+                             (int16_t)(r->renewals > 32767u ? 32767u : r->renewals),
+                             (int16_t)r->reason,
+                             app_to_raw16(r->x_target, 10000),
+                             (int16_t)(uint16_t)(r->trial & 0xFFFFu),
+                             app_to_raw16(r->swing_start, 10000)};
+    app_send_experience(a, 0, r->state, r->action, r->next_state, r->next_action, r->events, raw, D1_RAW_N);
 }
 
+/* EPISODE end (why 0) or initialise (why APP_EV_TIP: a tip constraint the host saw). */
 static void d1_end(app_t *a, uint8_t why)
 {
-    app_d1_t *d = &a->u.d1;
     const mflc_hil_cart_t *in = &a->sensor.u.hil_cart;
     d1_sensors_t s;
     d1_sensors(in, &s);
-    d1_experience(a, in, d1_state(d, &s), 0xFFFFu, (uint8_t)(APP_EV_END | why), d->prev_section);
-    d->have_prev = false;
-    if (why & APP_EV_TIP) {
-        d1_request_init(&d->ctrl);
+    d1_record_t r;
+    bool tip = (why & APP_EV_TIP) != 0u;
+    if (d1_abort(&a->u.d1.ctrl, &s, tip ? (uint8_t)D1_EV_TIP : (uint8_t)0u,
+                 tip ? (uint8_t)D1_REASON_CONSTRAINT : (uint8_t)D1_REASON_TIME, tip, &r)) {
+        d1_send_record(a, in, &r);
     }
+}
+
+static void d1_send_text(app_t *a, uint8_t severity, uint16_t code, const char *text)
+{
+    memset(&a->out, 0, sizeof a->out);
+    a->out.id = MFLC_MSG_TEXT;
+    a->out.u.text.severity = severity;
+    a->out.u.text.code = code;
+    size_t n = 0;
+    while (n < sizeof a->out.u.text.text && text[n] != 0) {
+        a->out.u.text.text[n] = (uint8_t)text[n];
+        n++;
+    }
+    a->out.u.text.text_len = (uint16_t)n;
+    app_send(a);
+}
+
+static uint32_t d1_select_cb(void *ctx, uint32_t state)
+{
+    app_t *a = ctx;
+    a->decisions++;
+    return app_select(a, 0, state, a->n_actions[0]);
 }
 
 static void d1_tick(app_t *a, bool running)
 {
-    app_d1_t *d = &a->u.d1;
+    d1_ctrl_t *c = &a->u.d1.ctrl;
     const mflc_hil_cart_t *in = &a->sensor.u.hil_cart;
     d1_sensors_t s;
     d1_sensors(in, &s);
     (void)failsafe_guard(&a->fs, s.x, s.theta);
-    uint8_t events = 0;
-
-    q16_t disp = q16_abs(q16_sub(Q16_PI, q16_abs(s.theta)));
-    if (disp > d->peak) {
-        d->peak = disp;
-    }
-
-    /* direct constraint and learning range: an encounter sends the control to initialisation */
-    q16_t half = d->axes[0].step / 2;
-    bool out_range = s.x < q16_sub(d->axes[0].min, half) || s.x > q16_add(d->axes[0].max, half);
-    bool hit = s.x <= P(D1_CX_MIN) || s.x >= P(D1_CX_MAX);
-    if ((hit || out_range) && !d->in_constraint) {
-        d->in_constraint = true;
-        events |= (uint8_t)((hit ? APP_EV_CART : 0u) | (out_range ? APP_EV_RANGE : 0u));
-        if (d->ctrl.section != D1_INIT) {
-            d1_request_init(&d->ctrl);
-        }
-    } else if (!hit && !out_range) {
-        d->in_constraint = false;
-    }
 
     q16_t volts = 0;
-    int r = 0;
-    uint8_t section = 5;
+    uint8_t section = D1_WAIT;
     uint8_t flags = 0;
     if (running) {
-        r = d1_step(&d->ctrl, &s, &volts);
-        if (r < 0) {
+        d1_tick_t t;
+        if (d1_step(c, &s, d1_select_cb, a, &volts, &t) < 0) {
             volts = 0;
-            r = 0;
+            memset(&t, 0, sizeof t);
         }
-        section = (uint8_t)(r & D1_SECTION_MASK);
-        uint32_t st = d1_state(d, &s);
-        if (d->prev_section == D1_SWING && section != D1_SWING) {
-            uint8_t ev = (uint8_t)(events | APP_EV_END);
-            if (section == D1_INVERTED) {
-                ev |= APP_EV_SUCCESS;
-            } else if (!(events & (APP_EV_CART | APP_EV_RANGE))) {
-                ev |= APP_EV_RENEWALS;
-            }
-            d1_experience(a, in, st, 0xFFFFu, ev, section);
-            d->have_prev = false;
-            events = 0;
+        for (unsigned i = 0; i < t.n_records; i++) {
+            d1_send_record(a, in, &t.rec[i]);
         }
-        if (r & D1_FLAG_DECISION) {
-            uint32_t act = app_select(a, 0, st, a->n_actions[0]);
-            q16_t dx = 0;
-            if (disc_axis_value(&d->axes[2], act, &dx) < 0) {
-                dx = 0;
-            }
-            d1_set_dx(&d->ctrl, dx);
-            d1_experience(a, in, st, (uint16_t)act, events, section);
-            d->have_prev = true;
-            d->prev_state = st;
-            d->prev_action = (uint16_t)act;
-            d->peak = disp;
-            d->renewals++;
-            a->decisions++;
-            flags |= 8u;
+        if (t.flags & D1_TICK_INIT_TIMEOUT) {
+            d1_send_text(a, MFLC_SEVERITY_WARNING, APP_EVT_D1_INIT_TIMEOUT,
+                         "init timeout: operator reset needed (EPISODE start)");
         }
-        if (section != D1_SWING) {
-            d->renewals = 0;
-        }
-        d->prev_section = section;
+        section = t.section;
+        if (t.flags & D1_TICK_DECISION) flags |= 8u;
+        if (t.flags & D1_TICK_WAITING) flags |= 16u;
     }
     volts = app_safe_output(a, volts, s.x, s.v, running, &flags);
     if (flags & 1u) {

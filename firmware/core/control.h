@@ -12,107 +12,205 @@
 #include "policy.h"
 
 /* ======================================================================================================
- * D1 - swing-up by substitute targets (seed chapter 2.2.1). Three sections:
- *   SWING      the knowledge Q(s, dx) picks dx; x_T = x_now + dx (eq. 2.1); a PD drives the cart to x_T.
- *   INVERTED   entered when |wrap(theta)| < capture_angle: pole PD (theta -> 0, rate omega) plus a
- *              cart-position outer PD (x -> x_T of the last decision), outputs summed.
- *   INIT       initialisation: PD back to x_home with a swing-attenuating term -init_damp * omega; entered
- *              when the pole falls out of the inverted section (|theta| > release_angle), after
- *              inverted_hold_ticks in the inverted section (seed: "initialise after 3 s"), after
- *              max_renewals decisions without capture (seed: "after 10 times knowledge renewal"), or on
- *              d1_request_init() (constraint encounter, decided by the app). Leaves to SWING when
- *              |x - x_home| <= home_tol, |v| <= home_v_tol and |omega| <= home_omega_tol.
- * Decision rule (substitute target renewal, SWING only), config renew:
- *   D1_RENEW_ON_REACH      |x - x_T| <= reach_tol, or max_ticks since the last decision;
- *   D1_RENEW_OMEGA_ZERO    omega changed sign (or reached 0) since the last tick, or max_ticks;
- *   D1_RENEW_EVERY         every max_ticks ticks.
- * The first SWING tick always requests a decision. When d1_step() returns D1_FLAG_DECISION the app
- * recognises the state, selects dx and calls d1_set_dx() before the next tick: x_T = x (at this tick) + dx.
- * The output of the requesting tick still used the previous target (one-sample latency, documented).
- * Sign conventions are carried by the (signed) gains in the configuration.
+ * D1 - swing-up by substitute targets (seed chapter 2.2.1): the fixed-point twin of the float reference
+ * host/mflc/learning/d1.py (D1Runner.run_trial / _hold / initialise and the functions they call), see
+ * docs/D1_DESIGN.md. Every function below names its float counterpart; units are Q16.16 SI.
+ *
+ * Trial state machine (d1_step, one call per 100 Hz tick; the checks use this tick's sensors, then the
+ * section that is current after them produces this tick's output, exactly as the reference's loop body
+ * "check the observation after the step, then compute the next command"):
+ *   trial start   (first tick after d1_start / d1_reset, or the tick the initialisation completes):
+ *                 s = cluster(x, omega), a = select(s), x_T = x + dx[a], renewals = 1, interval cleared
+ *                 (swing_max = swing_angle(theta), no over-speed); output swing_pd.
+ *   SWING         each later tick, in this order: swing_max update; constraint (cart, tip) or out of the
+ *                 learning range -> trial ends; capture region -> HOLD (the stabiliser runs this tick);
+ *                 over-speed flag; renewal due (bottom crossing with >= renew_min_ticks since the last
+ *                 decision, or >= renew_max_ticks) -> s' = cluster; if renewal_limit != 0 and renewals >=
+ *                 renewal_limit the trial ends (renewals) else a' = select(s'), x_T = x + dx[a'], a renewal
+ *                 record; then trial ticks >= trial_ticks -> trial ends (time). Output swing_pd.
+ *   HOLD          (the reference's _hold) hold_ticks stabiliser outputs about the last x_T; each later tick
+ *                 checks constraint_hit (cart, tip; not the learning range) -> ends (constraint), |theta| >
+ *                 fall_angle -> ends (fell), hold_ticks outputs done -> ends (success).
+ *   trial end     a terminal record; continuous mode -> INIT on the same tick; episodes mode -> WAIT.
+ *   INIT          (the reference's initialise) upright = |theta| < fall_angle at entry; x_ref = x. While
+ *                 upright: release when |x_ref - release_x| <= step and |x - release_x| < done_x, x_ref moves
+ *                 toward release_x by at most step = transport_speed * 0.01 s (kept in Q32.32), output
+ *                 stabiliser(x_ref); a later tick with |theta| > fall_angle also ends "upright". Not
+ *                 upright: init_done -> a new trial starts on this tick; else output init_control. After
+ *                 init_ticks outputs without completion -> WAIT with D1_TICK_INIT_TIMEOUT (operator reset).
+ *   WAIT          output 0 V until d1_start() (EPISODE start).
+ * Angles: theta in (-pi, pi] as the HIL frame carries it; a value outside [-pi, pi] is wrapped (so a
+ * sensor's -pi stays -pi, as in the reference). Over-speed uses capture_omega as its speed threshold.
  * ====================================================================================================== */
 
-/* D1 sections (the low bits of d1_step()'s return value). */
+/* D1 sections (also ACT_CART.section). */
 enum d1_section {
-    D1_SWING = 0,
-    D1_INVERTED = 1,
-    D1_INIT = 2,
+    D1_WAIT = 0,     /* no trial: 0 V, waiting for d1_start (episodes mode, operator reset) */
+    D1_SWING = 1,
+    D1_INVERTED = 2, /* the hold of the reference (stabiliser) */
+    D1_INIT = 3,
 };
 
-/* Flags or'ed into d1_step()'s return value. */
-#define D1_SECTION_MASK 0x0F
-#define D1_FLAG_DECISION 0x10        /* select a new dx now and call d1_set_dx() */
-#define D1_FLAG_SECTION_CHANGED 0x20 /* this tick ran a different section from the previous one */
-
-/* Decision rules. */
-enum d1_renew {
-    D1_RENEW_ON_REACH = 0,
-    D1_RENEW_OMEGA_ZERO = 1,
-    D1_RENEW_EVERY = 2,
+/* Modes (parameter d1_mode). */
+enum d1_mode {
+    D1_MODE_CONTINUOUS = 0, /* subjects 2, 3: trial -> INIT -> trial ... */
+    D1_MODE_EPISODES = 1,   /* subject 1: trial -> WAIT until d1_start (the host resets the plant) */
 };
+
+/* Trial end reasons (experience raw[7]; 0 = a renewal record). */
+enum d1_reason {
+    D1_REASON_RENEWAL = 0,
+    D1_REASON_INVERTED = 1,   /* captured and held hold_ticks: success */
+    D1_REASON_CONSTRAINT = 2, /* cart interval or tip box (swing or hold) */
+    D1_REASON_RANGE = 3,      /* out of the learning range (swing) */
+    D1_REASON_RENEWALS = 4,   /* renewal limit reached (bootstraps from next_state) */
+    D1_REASON_TIME = 5,       /* trial_ticks elapsed (or ended by the host) */
+    D1_REASON_FELL = 6,       /* |theta| > fall_angle during the hold */
+};
+
+/* Record event bits (the EXPERIENCE.events contract, firmware/app/README.md). */
+#define D1_EV_SUCCESS 0x01u
+#define D1_EV_CART 0x02u
+#define D1_EV_TIP 0x04u
+#define D1_EV_RANGE 0x08u
+#define D1_EV_END 0x20u
+#define D1_EV_RENEWALS 0x40u
+#define D1_EV_OVER_SPEED 0x80u
+
+/* d1_tick_t.flags */
+#define D1_TICK_DECISION 0x01u     /* an action was selected this tick */
+#define D1_TICK_TRIAL_END 0x02u    /* a trial ended this tick */
+#define D1_TICK_TRIAL_START 0x04u  /* a trial started this tick */
+#define D1_TICK_INIT_TIMEOUT 0x08u /* the initialisation exceeded init_ticks: operator reset needed */
+#define D1_TICK_WAITING 0x10u      /* section WAIT after this tick (d1_start needed) */
+
+#define D1_MAX_BOXES 2u
+#define D1_NO_ACTION 0xFFFFu
 
 /* Sensor frame of the cart-pendulum (Q16.16 SI). */
 typedef struct {
     q16_t x;      /* cart position [m] */
     q16_t v;      /* cart velocity [m/s] */
-    q16_t theta;  /* pole angle [rad], 0 = upright, pi = hanging */
+    q16_t theta;  /* pole angle [rad], 0 = upright, pi = hanging, (-pi, pi] */
     q16_t omega;  /* pole angular velocity [rad/s] */
 } d1_sensors_t;
 
-/* D1 configuration. */
+/* A pendulum-tip area (open rectangle, world frame, height up from the pivot line) [m]. */
 typedef struct {
-    pd_config_t swing_pd;        /* cart position to x_T: setpoint x_T, measurement x, rate v */
-    pd_config_t pole_pd;         /* inverted: setpoint 0, measurement wrap(theta), rate omega */
-    pd_config_t cart_pd;         /* inverted outer loop: setpoint x_T, measurement x, rate v */
-    pd_config_t init_pd;         /* initialisation: setpoint x_home, measurement x, rate v */
-    q16_t init_damp;             /* swing attenuation during INIT: u += -init_damp * omega [V/(rad/s)] */
-    q16_t capture_angle;         /* SWING -> INVERTED when |theta| < capture_angle [rad] */
-    q16_t release_angle;         /* INVERTED -> INIT when |theta| > release_angle [rad] */
-    uint32_t inverted_hold_ticks; /* INVERTED -> INIT after this many ticks (0: never) */
-    uint32_t max_renewals;       /* SWING -> INIT after this many decisions (0: never) */
-    q16_t x_home;                /* initial position [m] */
-    q16_t home_tol;              /* INIT -> SWING tolerances */
-    q16_t home_v_tol;
-    q16_t home_omega_tol;
-    uint8_t renew;               /* enum d1_renew */
-    q16_t reach_tol;             /* D1_RENEW_ON_REACH tolerance [m] */
-    uint32_t max_ticks;          /* decision timeout / period in ticks (>= 1) */
-    q16_t v_min;                 /* output saturation [V] */
-    q16_t v_max;
+    q16_t x0, x1, y0, y1;
+} d1_box_t;
+
+/* D1 configuration: every number of the experiment's [control], [thresholds], [decision], [constraints],
+ * [schedule] the firmware needs (docs/D1_DESIGN.md; parameter names in protocol/schema.toml). */
+typedef struct {
+    disc_axis_t x_axis, w_axis, dx_axis; /* recognition (Table 2.4) and the action axis */
+    q16_t v_limit;                       /* |V| saturation [V] */
+    q16_t swing_kp, swing_kd;            /* swing_pd [V/m], [V s/m] */
+    q16_t stab_k_theta, stab_k_omega, stab_k_x, stab_k_xdot; /* stabiliser [V/rad], [V s/rad], [V/m], [V s/m] */
+    q16_t init_kp, init_kd, init_att_w, init_att;            /* init_control [V/m], [V s/m], [V s/rad], [V] */
+    q16_t capture_angle, capture_omega, over_speed_angle, fall_angle; /* [rad], [rad/s], [rad], [rad] */
+    q16_t transport_speed, release_x, x0; /* [m/s], [m], [m] (x0: initialisation target) */
+    q16_t done_x, done_xdot, done_swing, done_omega; /* init_done thresholds [m], [m/s], [rad], [rad/s] */
+    uint32_t renew_min_ticks, renew_max_ticks;       /* renewal interval [ticks], max >= 1 */
+    uint32_t hold_ticks;                             /* success hold [ticks] */
+    uint32_t trial_ticks;                            /* trial time limit [ticks], >= 1 */
+    uint32_t renewal_limit;                          /* decisions per trial before "renewals" (0: none) */
+    uint32_t init_ticks;                             /* initialisation time limit [ticks], >= 1 */
+    q16_t learn_min, learn_max;                      /* learning range [m], closed */
+    bool cart_on;                                    /* cart interval (open) in force */
+    q16_t cart_min, cart_max;                        /* [m] */
+    uint8_t n_boxes;                                 /* tip areas in force (0..D1_MAX_BOXES) */
+    d1_box_t box[D1_MAX_BOXES];
+    q16_t pole_length;                               /* tip = (x + l sin theta, l cos theta) [m] */
+    uint8_t mode;                                    /* enum d1_mode */
 } d1_config_t;
+
+/* One experience record (firmware/app/README.md, D1). */
+typedef struct {
+    uint32_t state, next_state;
+    uint16_t action, next_action;    /* next_action D1_NO_ACTION: terminal */
+    uint8_t events;                  /* D1_EV_* */
+    uint8_t reason;                  /* enum d1_reason */
+    uint8_t section;                 /* section after the event */
+    uint16_t renewals;               /* decisions taken in this trial */
+    q16_t swing_max;                 /* max swing_angle of the interval [rad] */
+    q16_t x_target;                  /* x_T of the decision (state, action) [m] */
+    q16_t swing_start;               /* swing_angle at the trial's first decision [rad] */
+    uint32_t trial;                  /* trial number (1 = first since d1_reset) */
+} d1_record_t;
+
+/* What one tick did. */
+typedef struct {
+    uint8_t section;                 /* section that produced the output (enum d1_section) */
+    uint8_t flags;                   /* D1_TICK_* */
+    uint8_t n_records;               /* 0..2: a renewal record and/or a terminal record, in this order */
+    d1_record_t rec[2];
+} d1_tick_t;
+
+/* Action selection: returns the action index (< n_actions of the dx axis) for state s. */
+typedef uint32_t (*d1_select_fn)(void *ctx, uint32_t state);
 
 /* D1 controller state. */
 typedef struct {
     d1_config_t cfg;
-    pd_t swing, pole, cart, init;
+    uint32_t n_x, n_w, n_actions;
     uint8_t section;
-    bool started;            /* a tick has run since init/reset */
-    bool need_decision;      /* first SWING tick after entry */
+    bool start_pending;      /* the next tick starts a trial */
+    uint32_t trial;          /* trials started */
+    /* trial */
+    uint32_t state;          /* s of the current decision */
+    uint16_t action;
     q16_t x_target;          /* x_T [m] */
-    q16_t x_at_decision;     /* x_now of the tick that requested the decision */
-    q16_t prev_omega;
-    uint32_t ticks_since_decision;
-    uint32_t ticks_in_section;
-    uint32_t renewals;       /* decisions since the current SWING section began */
-    bool init_requested;
+    uint32_t renewals;       /* decisions in this trial */
+    uint32_t since;          /* ticks since the last decision */
+    uint32_t trial_ticks;    /* ticks since the trial started */
+    q16_t theta_prev;
+    q16_t swing_max;         /* interval maximum of swing_angle */
+    q16_t swing_start;
+    bool over_speed;
+    uint32_t hold;           /* stabiliser outputs in the hold */
+    /* initialisation */
+    uint32_t init_n;         /* outputs in the initialisation */
+    bool upright;
+    int64_t x_ref;           /* Q32.32 [m] */
 } d1_ctrl_t;
 
-/* Initialise (starts in SWING, x_T = x_home); MFLC_ERR_ARG on an invalid configuration. */
+/* Initialise: validates the configuration (MFLC_ERR_ARG: axes, ticks, mode, boxes, v_limit <= 0) and
+ * calls d1_reset(). */
 MFLC_WARN_UNUSED int d1_init(d1_ctrl_t *c, const d1_config_t *cfg);
 
-/* Back to the start of an episode (SWING, PD states cleared). */
+/* Back to the start (trial counter 0); the next tick starts trial 1. */
 void d1_reset(d1_ctrl_t *c);
 
-/* One 100 Hz tick: runs the section, writes the saturated voltage, returns section | flags (>= 0) or
- * MFLC_ERR_ARG. Scaling and overflow: Q16.16 throughout, PD sums in int64, output saturated to
- * [v_min, v_max]. */
-MFLC_WARN_UNUSED int d1_step(d1_ctrl_t *c, const d1_sensors_t *s, q16_t *volts_out);
+/* The next tick starts a trial (EPISODE start; from any section: a running trial is dropped silently). */
+void d1_start(d1_ctrl_t *c);
 
-/* Apply the selected substitute target displacement: x_T = x_now + dx (eq. 2.1), saturating. */
-void d1_set_dx(d1_ctrl_t *c, q16_t dx);
+/* One tick. select() is called for every decision (trial start and renewals, in that order within the
+ * tick). Writes the output [V] and what happened. MFLC_ERR_ARG on NULL arguments. Scaling and overflow:
+ * Q16.16 signals; each control law sums its exact Q32.32 products in int64 (gains within +-2^15 V/unit,
+ * differences saturated to int32, so |sum| < 2^63) and rounds and saturates once to +-v_limit. */
+MFLC_WARN_UNUSED int d1_step(d1_ctrl_t *c, const d1_sensors_t *s, d1_select_fn select, void *ctx,
+                             q16_t *volts_out, d1_tick_t *out);
 
-/* Force the initialisation section from the next tick (e.g. a constraint encounter). */
-void d1_request_init(d1_ctrl_t *c);
+/* Ends a running trial from outside a tick (EPISODE end / initialise), with the given extra events and
+ * reason, recognising next_state from s. Fills *rec and returns 1 if a trial was running, else 0. Then:
+ * to_init (continuous mode only) -> INIT from the next tick, else WAIT. */
+int d1_abort(d1_ctrl_t *c, const d1_sensors_t *s, uint8_t events, uint8_t reason, bool to_init, d1_record_t *rec);
+
+/* The parts (each the twin of the d1.py function of the same name). Voltages saturated to +-v_limit. */
+q16_t d1_swing_pd(const d1_config_t *k, q16_t x_target, q16_t x, q16_t xdot);
+q16_t d1_stabiliser(const d1_config_t *k, q16_t x_ref, const d1_sensors_t *s);
+q16_t d1_init_control(const d1_config_t *k, const d1_sensors_t *s);
+bool d1_init_done(const d1_config_t *k, const d1_sensors_t *s);
+bool d1_in_capture_region(const d1_config_t *k, q16_t theta, q16_t omega);
+bool d1_is_over_speed(const d1_config_t *k, q16_t theta, q16_t omega);
+bool d1_bottom_crossing(q16_t theta_prev, q16_t theta);
+q16_t d1_swing_angle(q16_t theta);
+/* 0 none, D1_EV_CART (outside the open cart interval) or D1_EV_TIP (tip strictly inside a box). */
+uint8_t d1_constraint_hit(const d1_config_t *k, q16_t x, q16_t theta);
+bool d1_out_of_learning_range(const d1_config_t *k, q16_t x);
+/* cluster(x, omega) = ix * n_w + iw (nearest grid point, clipped). */
+uint32_t d1_cluster(const d1_ctrl_t *c, q16_t x, q16_t omega);
 
 /* ======================================================================================================
  * D2 lean control (seed 3.2, fig. 3.7): a PD on the lean angle with theta_T as the reference moves the cart

@@ -1,4 +1,7 @@
-/* test_control.c - D1 sections and eq. 2.1 targets, D2 V_out budget switching and drone selector, D3 merge. */
+/* test_control.c - D1 control laws, predicates and trial state machine (the twin of d1.py), D2 V_out budget switching and drone selector, D3 merge. */
+#include <math.h>
+#include <string.h>
+
 #include "check.h"
 #include "control.h"
 
@@ -10,162 +13,377 @@ static pd_config_t pdc(q16_t kp, q16_t kd, q16_t lim)
     return c;
 }
 
+/* The P8M8 numbers of experiments/d1_subject2_p8m8.toml in Q16.16 (as d1_params.py maps them). */
 static d1_config_t d1_cfg(void)
 {
     d1_config_t c;
-    c.swing_pd = pdc(Q16_INT(50), Q16_INT(5), Q16_INT(100));
-    c.pole_pd = pdc(Q16_INT(-40), Q16_INT(-4), Q16_INT(100));
-    c.cart_pd = pdc(Q16_INT(-2), Q16_INT(-3), Q16_INT(100));
-    c.init_pd = pdc(Q16_INT(20), Q16_INT(10), Q16_INT(100));
-    c.init_damp = Q16_INT(1);
-    c.capture_angle = Q16_MILLI(300);
-    c.release_angle = Q16_MILLI(600);
-    c.inverted_hold_ticks = 300; /* 3 s */
-    c.max_renewals = 10;
-    c.x_home = 0;
-    c.home_tol = Q16_MILLI(20);
-    c.home_v_tol = Q16_MILLI(50);
-    c.home_omega_tol = Q16_MILLI(200);
-    c.renew = D1_RENEW_ON_REACH;
-    c.reach_tol = Q16_MILLI(20);
-    c.max_ticks = 50;
-    c.v_min = Q16_INT(-12);
-    c.v_max = Q16_INT(12);
+    memset(&c, 0, sizeof c);
+    c.x_axis = (disc_axis_t){Q16_INT(-1), Q16_INT(1), Q16_MILLI(200)};
+    c.w_axis = (disc_axis_t){Q16_INT(-14), Q16_INT(14), Q16_INT(2)};
+    c.dx_axis = (disc_axis_t){Q16_MILLI(-200), Q16_MILLI(200), Q16_MILLI(50)};
+    c.v_limit = Q16_INT(24);
+    c.swing_kp = Q16_INT(80);
+    c.swing_kd = Q16_MILLI(7500);
+    c.stab_k_theta = Q16_INT(52);
+    c.stab_k_omega = Q16_MILLI(8400);
+    c.stab_k_x = Q16_MILLI(15600);
+    c.stab_k_xdot = Q16_MILLI(14500);
+    c.init_kp = Q16_INT(20);
+    c.init_kd = Q16_INT(4);
+    c.init_att_w = Q16_MILLI(500);
+    c.init_att = Q16_INT(4);
+    c.capture_angle = Q16_MILLI(350);
+    c.capture_omega = Q16_INT(4);
+    c.over_speed_angle = Q16_MILLI(350);
+    c.fall_angle = Q16_MILLI(800);
+    c.transport_speed = Q16_MILLI(200);
+    c.release_x = 0;
+    c.x0 = 0;
+    c.done_x = Q16_MILLI(20);
+    c.done_xdot = Q16_MILLI(50);
+    c.done_swing = Q16_MILLI(50);
+    c.done_omega = Q16_MILLI(300);
+    c.renew_min_ticks = 20;
+    c.renew_max_ticks = 150;
+    c.hold_ticks = 300;
+    c.trial_ticks = 2000;
+    c.renewal_limit = 10;
+    c.init_ticks = 3000;
+    c.learn_min = Q16_INT(-1);
+    c.learn_max = Q16_INT(1);
+    c.cart_on = true;
+    c.cart_min = Q16_MILLI(-800);
+    c.cart_max = Q16_MILLI(800);
+    c.n_boxes = 1;
+    c.box[0] = (d1_box_t){Q16_MILLI(80), Q16_MILLI(300), Q16_MILLI(300), Q16_MILLI(600)};
+    c.pole_length = Q16_MILLI(400);
+    c.mode = D1_MODE_CONTINUOUS;
     return c;
 }
 
-static d1_sensors_t hanging(q16_t x) { d1_sensors_t s = {x, 0, Q16_PI, 0}; return s; }
+static double q2d(q16_t q) { return (double)q / 65536.0; }
+static q16_t d2q(double v) { return (q16_t)lround(v * 65536.0); }
+static double satd(double v, double lim) { return v > lim ? lim : (v < -lim ? -lim : v); }
 
-static void test_d1_substitute_target(void)
+static uint64_t rs = 0x243F6A8885A308D3ull;
+static double urand(double lo, double hi)
 {
-    d1_ctrl_t c;
-    d1_config_t cfg = d1_cfg();
-    CHECK_EQ(d1_init(&c, &cfg), MFLC_OK);
-    q16_t u = 1;
-    d1_sensors_t s = hanging(0);
-    int r = d1_step(&c, &s, &u);
-    CHECK_EQ(r, D1_SWING | D1_FLAG_DECISION); /* the first swing tick asks for a target */
-    CHECK_EQ(u, 0);                            /* x_T = x_home = x: nothing to do yet */
-    d1_set_dx(&c, Q16_MILLI(100));             /* x_T = 0 + 0.1 (eq. 2.1) */
-    CHECK_EQ(c.x_target, Q16_MILLI(100));
-    r = d1_step(&c, &s, &u);
-    CHECK_EQ(r, D1_SWING);
-    CHECK_EQ(u, 327700); /* 50 V/m * 6554 LSB (0.1 m) = 327700 LSB: the PD pushes toward x_T */
-    s.x = Q16_MILLI(95);         /* within reach_tol of x_T: renew */
-    r = d1_step(&c, &s, &u);
-    CHECK_EQ(r, D1_SWING | D1_FLAG_DECISION);
-    d1_set_dx(&c, Q16_MILLI(-200));
-    CHECK_EQ(c.x_target, Q16_MILLI(95) + Q16_MILLI(-200)); /* x_T = x_now + dx */
-    /* without reaching it, the decision comes back after exactly max_ticks */
-    int decided_at = -1;
-    for (int k = 1; k <= 60 && decided_at < 0; k++) {
-        if (d1_step(&c, &s, &u) & D1_FLAG_DECISION) decided_at = k;
-    }
-    CHECK_EQ(decided_at, 50);
-    CHECK_EQ(c.renewals, 3);
-    /* saturation: a far target clips the output to v_min/v_max */
-    d1_set_dx(&c, Q16_INT(2));
-    CHECK_EQ(d1_step(&c, &s, &u), D1_SWING);
-    CHECK_EQ(u, Q16_INT(12));
+    rs ^= rs >> 12; rs ^= rs << 25; rs ^= rs >> 27;
+    return lo + (hi - lo) * (double)((rs * 2685821657736338717ull) >> 11) / 9007199254740992.0;
 }
 
-static void test_d1_renewal_limit_and_init(void)
+/* The control laws against double arithmetic on the same quantised gains and inputs. */
+static void test_d1_laws(void)
 {
-    d1_ctrl_t c;
-    d1_config_t cfg = d1_cfg();
-    CHECK_EQ(d1_init(&c, &cfg), MFLC_OK);
-    d1_sensors_t s = hanging(0);
-    q16_t u;
-    int decisions = 0, r = 0;
-    /* target always "reached" (dx = 0): every tick is a decision until max_renewals */
-    for (int k = 0; k < 10; k++) {
-        r = d1_step(&c, &s, &u);
-        decisions += (r & D1_FLAG_DECISION) != 0;
-        d1_set_dx(&c, 0);
+    d1_config_t k = d1_cfg();
+    double worst = 0;
+    for (int i = 0; i < 20000; i++) {
+        d1_sensors_t s = {d2q(urand(-1, 1)), d2q(urand(-3, 3)), d2q(urand(-3.1415, 3.1415)), d2q(urand(-15, 15))};
+        q16_t xt = d2q(urand(-1.2, 1.2));
+        double x = q2d(s.x), v = q2d(s.v), th = q2d(s.theta), w = q2d(s.omega);
+        double lim = q2d(k.v_limit);
+        double e1 = satd(q2d(k.swing_kp) * (q2d(xt) - x) - q2d(k.swing_kd) * v, lim);
+        double e2 = satd(q2d(k.stab_k_theta) * th + q2d(k.stab_k_omega) * w + q2d(k.stab_k_x) * (x - q2d(xt)) +
+                             q2d(k.stab_k_xdot) * v, lim);
+        double e3 = satd(q2d(k.init_kp) * (q2d(k.x0) - x) - q2d(k.init_kd) * v + q2d(k.init_att_w) * w * cos(th) +
+                             q2d(k.init_att) * sin(th), lim);
+        double d1 = fabs(q2d(d1_swing_pd(&k, xt, s.x, s.v)) - e1);
+        double d2 = fabs(q2d(d1_stabiliser(&k, xt, &s)) - e2);
+        double d3 = fabs(q2d(d1_init_control(&k, &s)) - e3);
+        if (d1 > worst) worst = d1;
+        if (d2 > worst) worst = d2;
+        if (d3 > worst) worst = d3;
     }
-    CHECK_EQ(decisions, 10);
-    r = d1_step(&c, &s, &u); /* the 11th renewal is due: initialise instead (seed 2.3.1.4) */
-    CHECK_EQ(r, D1_INIT | D1_FLAG_SECTION_CHANGED);
-    /* INIT drives home; attenuation opposes omega */
-    s.x = Q16_MILLI(300);
-    s.omega = Q16_INT(2);
-    r = d1_step(&c, &s, &u);
-    CHECK_EQ(r, D1_INIT);
-    CHECK_EQ(u, 20 * -19661 - Q16_INT(2)); /* 20 V/m * (-0.3 m = -19661 LSB) - 1 V/(rad/s) * 2 rad/s */
-    /* settled at home: back to SWING with a fresh decision */
-    s = hanging(0);
-    r = d1_step(&c, &s, &u);
-    CHECK_EQ(r, D1_SWING | D1_FLAG_SECTION_CHANGED | D1_FLAG_DECISION);
-    CHECK_EQ(c.renewals, 1);
-    /* a constraint encounter reported by the app */
-    d1_request_init(&c);
-    s.x = Q16_MILLI(500);
-    r = d1_step(&c, &s, &u);
-    CHECK_EQ(r, D1_INIT | D1_FLAG_SECTION_CHANGED);
+    /* one rounding of the exact sum (0.5 LSB); init_control also rounds omega cos (0.5 LSB * 0.5 V s/rad)
+     * and carries the sin/cos error (<= 1 LSB * (4 V + 7.5 V)): < 16 LSB = 2.4e-4 V */
+    CHECK(worst < 16.0 / 65536.0);
+    CHECK_EQ(d1_swing_pd(&k, Q16_INT(1), 0, 0), Q16_INT(24)); /* saturated */
+    CHECK_EQ(d1_swing_pd(&k, Q16_INT(-1), 0, 0), Q16_INT(-24));
 }
 
-static void test_d1_inverted_section(void)
+static void test_d1_predicates(void)
 {
+    d1_config_t k = d1_cfg();
+    CHECK(d1_in_capture_region(&k, Q16_MILLI(349), Q16_MILLI(3999)));
+    CHECK(!d1_in_capture_region(&k, Q16_MILLI(350), 0));
+    CHECK(!d1_in_capture_region(&k, 0, Q16_INT(-4)));
+    CHECK(d1_is_over_speed(&k, Q16_MILLI(-100), Q16_INT(-4)));
+    CHECK(!d1_is_over_speed(&k, Q16_MILLI(-100), Q16_MILLI(3999)));
+    CHECK(d1_bottom_crossing(Q16_MILLI(3100), Q16_MILLI(-3100)));
+    CHECK(d1_bottom_crossing(-Q16_PI, Q16_PI));                /* -pi stays negative: a crossing */
+    CHECK(!d1_bottom_crossing(Q16_MILLI(100), Q16_MILLI(-100))); /* the top */
+    CHECK(!d1_bottom_crossing(Q16_MILLI(3100), Q16_MILLI(3000)));
+    CHECK(!d1_bottom_crossing(Q16_MILLI(3100), 0));
+    CHECK_EQ(d1_swing_angle(Q16_PI), 0);
+    CHECK_EQ(d1_swing_angle(0), Q16_PI);
+    /* cart interval (open) */
+    CHECK_EQ(d1_constraint_hit(&k, Q16_MILLI(799), Q16_PI), 0);
+    CHECK_EQ(d1_constraint_hit(&k, Q16_MILLI(800), Q16_PI), D1_EV_CART);
+    CHECK_EQ(d1_constraint_hit(&k, Q16_MILLI(-800), Q16_PI), D1_EV_CART);
+    /* tip box [0.08, 0.3] x [0.3, 0.6]: upright at x = 0.1 -> tip (0.1, 0.4) inside */
+    CHECK_EQ(d1_constraint_hit(&k, Q16_MILLI(100), 0), D1_EV_TIP);
+    CHECK_EQ(d1_constraint_hit(&k, Q16_MILLI(0), 0), 0);           /* tip x 0 */
+    CHECK_EQ(d1_constraint_hit(&k, Q16_MILLI(0), Q16_MILLI(500)), D1_EV_TIP); /* 0.4 sin .5 = .19, .4 cos .5 = .35 */
+    CHECK_EQ(d1_constraint_hit(&k, Q16_MILLI(0), Q16_MILLI(900)), 0);         /* height .25 */
+    k.cart_on = false;
+    CHECK_EQ(d1_constraint_hit(&k, Q16_INT(5), Q16_PI), 0);
+    CHECK(!d1_out_of_learning_range(&k, Q16_INT(1)));
+    CHECK(d1_out_of_learning_range(&k, Q16_INT(1) + 1));
+    CHECK(d1_out_of_learning_range(&k, Q16_INT(-1) - 1));
+    d1_sensors_t s = {Q16_MILLI(19), Q16_MILLI(-49), Q16_MILLI(-3100), Q16_MILLI(299)}; /* swing 0.0416 */
+    CHECK(d1_init_done(&k, &s));
+    s.omega = Q16_MILLI(300);
+    CHECK(!d1_init_done(&k, &s));
     d1_ctrl_t c;
-    d1_config_t cfg = d1_cfg();
-    CHECK_EQ(d1_init(&c, &cfg), MFLC_OK);
-    q16_t u;
-    d1_sensors_t s = hanging(0);
-    CHECK_EQ(d1_step(&c, &s, &u), D1_SWING | D1_FLAG_DECISION);
-    d1_set_dx(&c, Q16_MILLI(50));
-    /* swing up arrives near upright: theta = 2 pi + 0.2 wraps to 0.2 < capture 0.3 */
-    s.theta = Q16_TWO_PI + Q16_MILLI(200);
-    s.x = Q16_MILLI(50);
-    int r = d1_step(&c, &s, &u);
-    CHECK_EQ(r, D1_INVERTED | D1_FLAG_SECTION_CHANGED);
-    /* pole PD -40 * (0 - 0.2) = +8 V, plus cart PD -2 * (x_T - x) = 0 (x = x_T = 0.05) */
-    CHECK_EQ(u, -40 * -13107);
-    r = d1_step(&c, &s, &u);
-    CHECK_EQ(r, D1_INVERTED);
-    /* stays while within release_angle */
-    s.theta = Q16_MILLI(-500);
-    CHECK_EQ(d1_step(&c, &s, &u), D1_INVERTED);
-    /* falls beyond release_angle: initialise */
-    s.theta = Q16_MILLI(700);
-    CHECK_EQ(d1_step(&c, &s, &u), D1_INIT | D1_FLAG_SECTION_CHANGED);
-    /* hold rule: after inverted_hold_ticks in INVERTED, initialise (seed: after 3 s) */
-    d1_reset(&c);
-    s.theta = 0;
-    s.x = 0;
-    CHECK_EQ(d1_step(&c, &s, &u), D1_INVERTED);
-    int left_at = -1;
-    for (int k = 1; k <= 400 && left_at < 0; k++) {
-        if ((d1_step(&c, &s, &u) & D1_SECTION_MASK) == D1_INIT) left_at = k;
-    }
-    CHECK_EQ(left_at, 300);
+    CHECK_EQ(d1_init(&c, &k), MFLC_OK);
+    CHECK_EQ(d1_cluster(&c, 0, 0), 5u * 15u + 7u);
+    CHECK_EQ(d1_cluster(&c, Q16_INT(-5), Q16_INT(-30)), 0u);
+    CHECK_EQ(d1_cluster(&c, Q16_MILLI(990), Q16_INT(30)), 164u);
+    CHECK_EQ(d1_cluster(&c, Q16_MILLI(-899), Q16_MILLI(1001)), 1u * 15u + 8u); /* nearest grid point */
 }
 
-static void test_d1_omega_rule_and_errors(void)
+/* select(): always action 8 (dx = +0.2), counting the calls and remembering the last state. */
+typedef struct {
+    unsigned calls;
+    uint32_t last_state;
+    uint32_t action;
+} sel_ctx_t;
+
+static uint32_t sel_fixed(void *ctx, uint32_t state)
 {
+    sel_ctx_t *sc = ctx;
+    sc->calls++;
+    sc->last_state = state;
+    return sc->action;
+}
+
+static d1_sensors_t hanging(q16_t x, q16_t theta, q16_t omega)
+{
+    d1_sensors_t s = {x, 0, theta, omega};
+    return s;
+}
+
+/* The trial state machine (run_trial / _hold / initialise) on scripted observations. */
+static void test_d1_state_machine(void)
+{
+    d1_config_t k = d1_cfg();
+    k.n_boxes = 0;
+    k.renewal_limit = 3;
     d1_ctrl_t c;
-    d1_config_t cfg = d1_cfg();
-    cfg.renew = D1_RENEW_OMEGA_ZERO;
-    cfg.max_ticks = 1000;
-    CHECK_EQ(d1_init(&c, &cfg), MFLC_OK);
-    q16_t u;
-    d1_sensors_t s = hanging(0);
-    s.omega = Q16_INT(1);
-    CHECK_EQ(d1_step(&c, &s, &u), D1_SWING | D1_FLAG_DECISION);
-    d1_set_dx(&c, Q16_MILLI(100));
-    CHECK_EQ(d1_step(&c, &s, &u), D1_SWING);
-    s.omega = Q16_MILLI(10);
-    CHECK_EQ(d1_step(&c, &s, &u), D1_SWING);
-    s.omega = Q16_MILLI(-10); /* zero crossing of omega: renew */
-    CHECK_EQ(d1_step(&c, &s, &u), D1_SWING | D1_FLAG_DECISION);
-    CHECK_EQ(d1_step(NULL, &s, &u), MFLC_ERR_ARG);
+    CHECK_EQ(d1_init(&c, &k), MFLC_OK);
+    sel_ctx_t sc = {0, 0, 8};
+    d1_tick_t t;
+    q16_t u = 0;
+
+    /* trial 1 starts on the first tick: decision on (0, 0), x_T = 0.2, swing_pd output */
+    d1_sensors_t s = hanging(0, Q16_PI, 0);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.section, D1_SWING);
+    CHECK_EQ(t.flags, D1_TICK_DECISION | D1_TICK_TRIAL_START);
+    CHECK_EQ(t.n_records, 0);
+    CHECK_EQ(sc.last_state, 5u * 15u + 7u);
+    CHECK_EQ(u, d1_swing_pd(&k, c.x_target, 0, 0));
+    CHECK_EQ(c.x_target, Q16_MILLI(200) + 2); /* dx = -0.2 + 8 * 0.05 on the Q16.16 grid (-13107 + 8 * 3277) */
+
+    /* a bottom crossing before renew_min_ticks does not renew; the max interval does (150 ticks) */
+    s = hanging(0, Q16_MILLI(3100), Q16_INT(1));
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    s.theta = Q16_MILLI(-3100);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.flags, 0);
+    for (int i = 3; i < 150; i++) {
+        CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+        CHECK_EQ(t.flags, 0);
+    }
+    s.x = Q16_MILLI(100);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK); /* 150 ticks after the decision */
+    CHECK_EQ(t.flags, D1_TICK_DECISION);
+    CHECK_EQ(t.n_records, 1);
+    CHECK_EQ(t.rec[0].state, 5u * 15u + 7u);
+    CHECK_EQ(t.rec[0].action, 8);
+    CHECK_EQ(t.rec[0].next_state, 6u * 15u + 8u); /* x 0.1 -> grid 0.2 (half-way goes up), omega 1 -> 2 */
+    CHECK_EQ(t.rec[0].next_action, 8);
+    CHECK_EQ(t.rec[0].reason, D1_REASON_RENEWAL);
+    CHECK_EQ(t.rec[0].renewals, 2);
+    CHECK_EQ(t.rec[0].events, 0);
+    CHECK_EQ(t.rec[0].swing_max, Q16_PI - Q16_MILLI(3100));
+    CHECK_EQ(t.rec[0].x_target, Q16_MILLI(200) + 2);
+    CHECK_EQ(t.rec[0].trial, 1u);
+    /* a crossing >= 20 ticks later renews; over speed is impossible here, so record it manually later */
+    for (int i = 0; i < 19; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    s.theta = Q16_MILLI(3100);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.flags, D1_TICK_DECISION); /* 20 ticks, crossing: third decision */
+    CHECK_EQ(t.rec[0].renewals, 3);
+    /* the 4th renewal is due with renewals = 3 = limit: the trial ends (renewals), INIT on the same tick */
+    for (int i = 0; i < 19; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    s.theta = Q16_MILLI(-3100);
+    unsigned calls = sc.calls;
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(sc.calls, calls); /* no selection at the limit */
+    CHECK_EQ(t.flags, D1_TICK_TRIAL_END);
+    CHECK_EQ(t.section, D1_INIT);
+    CHECK_EQ(t.n_records, 1);
+    CHECK_EQ(t.rec[0].next_action, D1_NO_ACTION);
+    CHECK_EQ(t.rec[0].events, D1_EV_END | D1_EV_RENEWALS);
+    CHECK_EQ(t.rec[0].reason, D1_REASON_RENEWALS);
+    CHECK_EQ(t.rec[0].section, D1_INIT);
+    CHECK_EQ(u, d1_init_control(&k, &s)); /* not upright: init_control from the first init tick */
+
+    /* INIT until init_done; then trial 2 starts on that very tick */
+    for (int i = 0; i < 10; i++) {
+        CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+        CHECK_EQ(t.section, D1_INIT);
+    }
+    s = hanging(Q16_MILLI(10), Q16_MILLI(3120), Q16_MILLI(100));
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.section, D1_SWING);
+    CHECK_EQ(t.flags, D1_TICK_DECISION | D1_TICK_TRIAL_START);
+    CHECK_EQ(c.trial, 2u);
+    CHECK_EQ(u, d1_swing_pd(&k, c.x_target, s.x, s.v));
+
+    /* capture -> hold (stabiliser about the last x_T) -> success after hold_ticks outputs -> upright INIT */
+    s = hanging(0, Q16_MILLI(300), Q16_INT(1));
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.section, D1_INVERTED);
+    CHECK_EQ(u, d1_stabiliser(&k, c.x_target, &s));
+    s = hanging(Q16_MILLI(200), Q16_MILLI(10), 0);
+    for (int i = 1; i < 300; i++) {
+        CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+        CHECK_EQ(t.section, D1_INVERTED);
+    }
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK); /* 300 outputs done */
+    CHECK_EQ(t.flags, D1_TICK_TRIAL_END);
+    CHECK_EQ(t.rec[0].events, D1_EV_END | D1_EV_SUCCESS);
+    CHECK_EQ(t.rec[0].reason, D1_REASON_INVERTED);
+    CHECK_EQ(t.section, D1_INIT);
+    CHECK(c.upright);
+    /* transport: the reference moves 2 mm per tick toward release_x = 0 (x_ref starts at x = 0.2) */
+    CHECK_EQ(u, d1_stabiliser(&k, Q16_MILLI(198), &s));
+    for (int i = 0; i < 99; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK(q16_abs(q16_sub(q16_sat32((c.x_ref + 32768) >> 16), 0)) <= 2); /* reference at 0 after 100 ticks */
+    CHECK(c.upright); /* the cart is still at 0.2 */
+    s.x = Q16_MILLI(10);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK(!c.upright); /* released: cart within done_x of release_x, reference there */
+    CHECK_EQ(t.section, D1_INIT);
+
+    /* init timeout: 3000 outputs without init_done -> WAIT, operator reset */
+    s = hanging(Q16_MILLI(500), Q16_MILLI(2000), Q16_INT(3));
+    int timeout_at = -1;
+    for (int i = 0; i < 3100 && timeout_at < 0; i++) {
+        CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+        if (t.flags & D1_TICK_INIT_TIMEOUT) timeout_at = i;
+    }
+    CHECK_EQ(timeout_at, 3000 - 101 - 1 + 1);
+    CHECK_EQ(t.section, D1_WAIT);
+    CHECK_EQ(u, 0);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.flags, D1_TICK_WAITING);
+    d1_start(&c); /* EPISODE start */
+    s = hanging(0, Q16_PI, 0);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.flags, D1_TICK_DECISION | D1_TICK_TRIAL_START);
+    CHECK_EQ(c.trial, 3u);
+
+    /* constraint in the swing: cart at 0.8 -> terminal (cart), INIT */
+    s.x = Q16_MILLI(800);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.rec[0].events, D1_EV_END | D1_EV_CART);
+    CHECK_EQ(t.rec[0].reason, D1_REASON_CONSTRAINT);
+    CHECK_EQ(t.rec[0].next_state, 9u * 15u + 7u);
+    CHECK_EQ(t.section, D1_INIT);
+}
+
+/* Episodes mode, hold failures, over speed, the time limit and aborts. */
+static void test_d1_episodes_and_failures(void)
+{
+    d1_config_t k = d1_cfg();
+    k.mode = D1_MODE_EPISODES;
+    k.renewal_limit = 0;
+    k.trial_ticks = 400;
+    k.n_boxes = 0;
+    d1_ctrl_t c;
+    CHECK_EQ(d1_init(&c, &k), MFLC_OK);
+    sel_ctx_t sc = {0, 0, 0};
+    d1_tick_t t;
+    q16_t u = 0;
+    d1_sensors_t s = hanging(0, Q16_PI, 0);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(c.x_target, Q16_MILLI(-200));
+    /* over speed near the top, then a renewal record carries bit7 */
+    s = hanging(0, Q16_MILLI(300), Q16_INT(6));
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.section, D1_SWING);
+    CHECK(c.over_speed);
+    s = hanging(0, Q16_MILLI(3000), Q16_INT(6));
+    for (int i = 2; i < 150; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.n_records, 1);
+    CHECK_EQ(t.rec[0].events, D1_EV_OVER_SPEED);
+    CHECK_EQ(t.rec[0].swing_max, Q16_PI - Q16_MILLI(300));
+    CHECK(!c.over_speed);
+    /* no renewal limit; the time limit at 400 ticks ends the trial and the firmware waits */
+    int end_at = -1;
+    for (int i = 151; i <= 400 && end_at < 0; i++) {
+        CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+        if (t.flags & D1_TICK_TRIAL_END) end_at = i;
+    }
+    CHECK_EQ(end_at, 400);
+    CHECK_EQ(t.n_records, 1); /* renewals at 150 and 300 ticks; 400 is only the time limit */
+    CHECK_EQ(t.rec[0].reason, D1_REASON_TIME);
+    CHECK_EQ(t.rec[0].events, D1_EV_END);
+    CHECK_EQ(t.rec[0].renewals, 3);
+    CHECK_EQ(t.section, D1_WAIT);
+    CHECK_EQ(t.flags & D1_TICK_WAITING, D1_TICK_WAITING);
+    CHECK_EQ(u, 0);
+
+    /* a fall during the hold */
+    d1_start(&c);
+    s = hanging(0, Q16_PI, 0);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    s = hanging(0, Q16_MILLI(300), Q16_INT(2));
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.section, D1_INVERTED);
+    s.theta = Q16_MILLI(801);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.rec[0].reason, D1_REASON_FELL);
+    CHECK_EQ(t.rec[0].events, D1_EV_END);
+    CHECK_EQ(t.section, D1_WAIT);
+
+    /* learning range: x beyond 1 m in the swing (no cart interval) */
+    k.cart_on = false;
+    CHECK_EQ(d1_init(&c, &k), MFLC_OK);
+    s = hanging(0, Q16_PI, 0);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    s.x = Q16_MILLI(1001);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.rec[0].events, D1_EV_END | D1_EV_RANGE);
+    CHECK_EQ(t.rec[0].reason, D1_REASON_RANGE);
+
+    /* abort by the host (EPISODE initialise: tip), continuous mode -> INIT */
+    k.mode = D1_MODE_CONTINUOUS;
+    CHECK_EQ(d1_init(&c, &k), MFLC_OK);
+    s = hanging(0, Q16_PI, 0);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    d1_record_t r;
+    CHECK_EQ(d1_abort(&c, &s, D1_EV_TIP, D1_REASON_CONSTRAINT, true, &r), 1);
+    CHECK_EQ(r.events, D1_EV_END | D1_EV_TIP);
+    CHECK_EQ(r.section, D1_INIT);
+    CHECK_EQ(c.section, D1_INIT);
+    CHECK_EQ(d1_abort(&c, &s, 0, D1_REASON_TIME, false, &r), 0);
+    CHECK_EQ(c.section, D1_WAIT);
+
+    /* invalid configurations */
+    CHECK_EQ(d1_step(NULL, &s, sel_fixed, &sc, &u, &t), MFLC_ERR_ARG);
     d1_config_t bad = d1_cfg();
-    bad.max_ticks = 0;
+    bad.renew_max_ticks = 0;
     CHECK_EQ(d1_init(&c, &bad), MFLC_ERR_ARG);
     bad = d1_cfg();
-    bad.release_angle = Q16_MILLI(100); /* release < capture */
+    bad.x_axis.step = 0;
     CHECK_EQ(d1_init(&c, &bad), MFLC_ERR_ARG);
     bad = d1_cfg();
-    bad.swing_pd.dt = 0;
+    bad.mode = 7;
     CHECK_EQ(d1_init(&c, &bad), MFLC_ERR_ARG);
 }
 
@@ -323,10 +541,10 @@ static void test_d3_merge(void)
 
 int main(void)
 {
-    RUN_TEST(test_d1_substitute_target);
-    RUN_TEST(test_d1_renewal_limit_and_init);
-    RUN_TEST(test_d1_inverted_section);
-    RUN_TEST(test_d1_omega_rule_and_errors);
+    RUN_TEST(test_d1_laws);
+    RUN_TEST(test_d1_predicates);
+    RUN_TEST(test_d1_state_machine);
+    RUN_TEST(test_d1_episodes_and_failures);
     RUN_TEST(test_d2_lean_budget);
     RUN_TEST(test_d2_drone);
     RUN_TEST(test_d2_drone_decide);

@@ -1,5 +1,6 @@
 /* test_fixp.c - Q16.16 helpers against a double reference: rounding, saturation, conversion, angle wrap. */
 #include <math.h>
+#include <stdio.h>
 
 #include "check.h"
 #include "fixp.h"
@@ -123,6 +124,32 @@ static void test_wrap(void)
     CHECK_EQ(bad, 0);
 }
 
+/* q16_sin / q16_cos against libm on the same (quantised) input: <= 1 LSB everywhere (fixp.h bound). */
+static void test_sin_cos(void)
+{
+    CHECK_EQ(q16_sin(0), 0);
+    CHECK_EQ(q16_cos(0), Q16_ONE);
+    CHECK_EQ(q16_sin(Q16_HALF_PI), Q16_ONE);
+    CHECK_EQ(q16_cos(Q16_PI), -Q16_ONE);
+    double worst_s = 0, worst_c = 0;
+    for (int32_t a = -2 * Q16_TWO_PI; a <= 2 * Q16_TWO_PI; a += 7) {
+        double ds = fabs((double)q16_sin(a) - 65536.0 * sin(q2d(a)));
+        double dc = fabs((double)q16_cos(a) - 65536.0 * cos(q2d(a)));
+        if (ds > worst_s) worst_s = ds;
+        if (dc > worst_c) worst_c = dc;
+    }
+    for (int i = 0; i < 200000; i++) {
+        q16_t a = (q16_t)rnd32();
+        double ds = fabs((double)q16_sin(a) - 65536.0 * sin(q2d(a)));
+        double dc = fabs((double)q16_cos(a) - 65536.0 * cos(q2d(a)));
+        if (ds > worst_s) worst_s = ds;
+        if (dc > worst_c) worst_c = dc;
+    }
+    printf("q16_sin max error %.3f LSB, q16_cos %.3f LSB\n", worst_s, worst_c);
+    CHECK(worst_s <= 1.0);
+    CHECK(worst_c <= 1.0);
+}
+
 int main(void)
 {
     RUN_TEST(test_constants);
@@ -130,5 +157,6 @@ int main(void)
     RUN_TEST(test_saturation);
     RUN_TEST(test_conversion);
     RUN_TEST(test_wrap);
+    RUN_TEST(test_sin_cos);
     return CHECK_DONE();
 }

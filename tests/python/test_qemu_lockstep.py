@@ -3,7 +3,7 @@ and bit-for-bit agreement between the native process and the STM32F405 image.
 
 The host pushes a hand-made D1 table (165 states x 9 actions, discretisation hash computed here from the
 contract in firmware/core/discretise.h), selects LOCKSTEP + GREEDY with decisions forced every 3 ticks
-(d1_renew = 2, d1_max_ticks = 3), and feeds synthetic HIL_CART frames that keep the controller in its
+(d1_renew_ticks = 3 | 3 << 16: a renewal every 3 ticks, no renewal limit), and feeds synthetic HIL_CART frames that keep the controller in its
 swing section (|theta| near pi, x inside the learning range). Every EXPERIENCE record with a next action
 must carry the argmax (ties: lowest index) of the pushed row of the state recognised from that tick's
 x and omega (nearest grid point), and every ACT_CART must echo its tick.
@@ -120,7 +120,8 @@ def run_lockstep(conn: str) -> tuple[list[tuple], list[tuple], list[tuple[int, i
     exps: list[tuple] = []
     with open_firmware(conn) as fw:
         assert fw.info is not None and fw.info.design == "D1_SWINGUP"
-        fw.set_params({"d1_renew": 2, "d1_max_ticks": MAX_TICKS, "failsafe_ticks": 50, "experience": 1})
+        fw.set_params({"d1_renew_ticks": MAX_TICKS | (MAX_TICKS << 16), "d1_renewal_limit": 0, "failsafe_ticks": 50,
+                       "experience": 1})
         st = fw.push_table(0, table, version=1, disc_hash=disc_hash(sa, aa))
         assert st.state == M.TableState.READY
         fw.set_mode(M.Mode.LOCKSTEP, M.Policy.GREEDY, seed=1)
@@ -162,7 +163,7 @@ def _wait_act(fw, tick: int):
 
 def check_run(acts, exps, inputs, table) -> None:
     assert [a[0] for a in acts] == [(k + 1) & 0xFFFF for k in range(len(inputs))]
-    assert all(a[2] == 0 for a in acts), "left the swing section"
+    assert all(a[2] == 1 for a in acts), "left the swing section (ACT_CART.section 1)"
     assert all(not (a[3] & 1) for a in acts), "failsafe engaged"
     decisions = [e for e in exps if e[6] != 0xFFFF]
     assert len(decisions) >= len(inputs) // MAX_TICKS - 2

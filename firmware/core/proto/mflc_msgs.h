@@ -17,7 +17,7 @@ extern "C" {
 #endif
 
 #define MFLC_PROTOCOL_VERSION 1u
-#define MFLC_SCHEMA_HASH 0x14F3FB90u
+#define MFLC_SCHEMA_HASH 0x8F95B69Fu
 #define MFLC_MAX_PAYLOAD 520u
 #define MFLC_TABLE_CHUNK_SIZE 512u
 #define MFLC_MSG_COUNT 25u
@@ -395,28 +395,38 @@ enum mflc_param_type { MFLC_PARAM_I32 = 0, MFLC_PARAM_Q16 = 1, MFLC_PARAM_U32 = 
 #define MFLC_PARAM_D1_DX_MIN 26u /* action axis dx: first substitute target displacement [m] */
 #define MFLC_PARAM_D1_DX_MAX 27u /* action axis dx: last displacement [m] */
 #define MFLC_PARAM_D1_DX_STEP 28u /* action axis dx: step [m] */
-#define MFLC_PARAM_D1_SWING_KP 30u /* swing section PD to x_T: proportional gain [V/m] */
-#define MFLC_PARAM_D1_SWING_KD 31u /* swing section PD: derivative gain on the cart velocity [V/(m/s)] */
-#define MFLC_PARAM_D1_POLE_KP 32u /* inverted section pole PD: gain on theta [V/rad] (sign per plant convention) */
-#define MFLC_PARAM_D1_POLE_KD 33u /* inverted section pole PD: gain on omega [V/(rad/s)] */
-#define MFLC_PARAM_D1_CART_KP 34u /* inverted section cart outer PD: gain on x [V/m] */
-#define MFLC_PARAM_D1_CART_KD 35u /* inverted section cart outer PD: gain on the cart velocity [V/(m/s)] */
-#define MFLC_PARAM_D1_INIT_KP 36u /* initialisation section PD to x_home: proportional gain [V/m] */
-#define MFLC_PARAM_D1_INIT_KD 37u /* initialisation section PD: derivative gain [V/(m/s)] */
-#define MFLC_PARAM_D1_INIT_DAMP 38u /* initialisation swing attenuation: u += -init_damp * omega [V/(rad/s)] */
-#define MFLC_PARAM_D1_CAPTURE 39u /* swing -> inverted when |theta| < capture [rad] */
-#define MFLC_PARAM_D1_RELEASE 40u /* inverted -> initialisation when |theta| > release [rad] */
-#define MFLC_PARAM_D1_HOLD_TICKS 41u /* inverted -> initialisation after this many ticks (seed: 3 s); 0 never */
-#define MFLC_PARAM_D1_MAX_RENEWALS 42u /* swing -> initialisation after this many decisions without capture (seed 2.3.1.4: 10); 0 never */
-#define MFLC_PARAM_D1_HOME_TOL 43u /* initialisation done when |x - x_home| <= home_tol [m] */
-#define MFLC_PARAM_D1_HOME_V_TOL 44u /* and |v| <= home_v_tol [m/s] */
-#define MFLC_PARAM_D1_HOME_W_TOL 45u /* and |omega| <= home_w_tol [rad/s] */
-#define MFLC_PARAM_D1_RENEW 46u /* decision rule: 0 on reaching x_T, 1 at omega zero crossings, 2 every max_ticks */
-#define MFLC_PARAM_D1_REACH_TOL 47u /* rule 0: x_T reached when |x - x_T| <= reach_tol [m] */
-#define MFLC_PARAM_D1_MAX_TICKS 48u /* decision timeout (rules 0, 1) or period (rule 2) [ticks] */
-#define MFLC_PARAM_D1_CX_MIN 49u /* direct constraint: x <= cx_min is a constraint encounter -> initialisation [m] */
-#define MFLC_PARAM_D1_CX_MAX 50u /* direct constraint: x >= cx_max is a constraint encounter -> initialisation [m] */
-#define MFLC_PARAM_COUNT 40u
+#define MFLC_PARAM_D1_MODE 29u /* D1 trial sequencing: 0 continuous (subjects 2, 3: trial -> initialisation -> trial), 1 episodes (subject 1: after a trial 0 V until EPISODE start) */
+#define MFLC_PARAM_D1_SWING_KP 30u /* swing_pd: V = Kp (x_T - x) - Kd xdot; Kp [V/m] */
+#define MFLC_PARAM_D1_SWING_KD 31u /* swing_pd: Kd [V s/m] */
+#define MFLC_PARAM_D1_STAB_K_THETA 32u /* stabiliser: V = k_th theta + k_w omega + k_x (x - x_ref) + k_v xdot; k_th [V/rad] */
+#define MFLC_PARAM_D1_STAB_K_OMEGA 33u /* stabiliser: k_w [V s/rad] */
+#define MFLC_PARAM_D1_STAB_K_X 34u /* stabiliser: k_x [V/m] */
+#define MFLC_PARAM_D1_STAB_K_XDOT 35u /* stabiliser: k_v [V s/m] */
+#define MFLC_PARAM_D1_INIT_KP 36u /* init_control: V = Kp_i (x0 - x) - Kd_i xdot + k_att_w omega cos(theta) + k_att sin(theta); Kp_i [V/m] (also the failsafe PD hold) */
+#define MFLC_PARAM_D1_INIT_KD 37u /* init_control: Kd_i [V s/m] (also the failsafe PD hold) */
+#define MFLC_PARAM_D1_INIT_ATT_W 38u /* init_control: k_att_w [V s/rad] */
+#define MFLC_PARAM_D1_INIT_ATT 39u /* init_control: k_att [V] */
+#define MFLC_PARAM_D1_CAPTURE 40u /* capture region |theta| < lo and |omega| < hi, packed lo | hi << 16 (int16 each): lo [1e-3 rad], hi [1e-3 rad/s]; hi is also the over-speed threshold */
+#define MFLC_PARAM_D1_OVER_SPEED_ANGLE 41u /* over speed: |theta| < this with |omega| >= the capture speed [rad] */
+#define MFLC_PARAM_D1_FALL_ANGLE 42u /* hold lost (fell) when |theta| > this; initialisation: upright while |theta| < this [rad] */
+#define MFLC_PARAM_D1_TRANSPORT_SPEED 43u /* initialisation: speed of the stabiliser's reference carrying an upright pendulum to release_x [m/s] */
+#define MFLC_PARAM_D1_RELEASE_X 44u /* initialisation: where the upright pendulum is released [m] */
+#define MFLC_PARAM_D1_X0 45u /* initialisation target x0 (the initial state's cart position) [m] */
+#define MFLC_PARAM_D1_DONE_CART 46u /* init_done: |x - x0| < lo and |xdot| < hi, packed lo | hi << 16 (int16 each): lo [1e-3 m], hi [1e-3 m/s] */
+#define MFLC_PARAM_D1_DONE_POLE 47u /* init_done: pi - |theta| < lo and |omega| < hi, packed lo | hi << 16 (int16 each): lo [1e-3 rad], hi [1e-3 rad/s] */
+#define MFLC_PARAM_D1_RENEW_TICKS 48u /* knowledge renewal at a bottom crossing >= lo ticks after the last decision, at the latest hi ticks after it; packed lo | hi << 16 [ticks], hi >= 1 */
+#define MFLC_PARAM_D1_HOLD_TICKS 49u /* success: the stabiliser holds the capture this many ticks (success_hold_s / 0.01 s) [ticks] */
+#define MFLC_PARAM_D1_TRIAL_TICKS 50u /* trial (episode) time limit [ticks] */
+#define MFLC_PARAM_D1_RENEWAL_LIMIT 51u /* continuous mode: the trial ends (renewals, bootstrapping) when a renewal is due after this many decisions; 0 none [decisions] */
+#define MFLC_PARAM_D1_INIT_TICKS 52u /* initialisation time limit; beyond it 0 V and 'operator reset needed' (TEXT 8, ACT_CART flags bit4) [ticks] */
+#define MFLC_PARAM_D1_LEARN_RANGE 53u /* learning range lo <= x <= hi (outside: trial ends, range), packed lo | hi << 16 (int16 each) [1e-3 m] */
+#define MFLC_PARAM_D1_CART_RANGE 54u /* direct constraint: cart interval lo < x < hi, packed lo | hi << 16 (int16 each) [1e-3 m]; lo >= hi: none */
+#define MFLC_PARAM_D1_TIP1_X 55u /* indirect constraint box 1: tip x in (lo, hi), packed lo | hi << 16 (int16 each) [1e-3 m]; lo >= hi: no box */
+#define MFLC_PARAM_D1_TIP1_Y 56u /* box 1: tip height l cos(theta) in (lo, hi), packed lo | hi << 16 [1e-3 m] */
+#define MFLC_PARAM_D1_TIP2_X 57u /* indirect constraint box 2: tip x in (lo, hi), packed [1e-3 m]; lo >= hi: no box */
+#define MFLC_PARAM_D1_TIP2_Y 58u /* box 2: tip height in (lo, hi), packed [1e-3 m] */
+#define MFLC_PARAM_D1_POLE_LENGTH 59u /* pole length l for the tip position (x + l sin theta, l cos theta) [m] */
+#define MFLC_PARAM_COUNT 50u
 
 typedef struct {
     uint16_t id;

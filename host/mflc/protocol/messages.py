@@ -13,7 +13,7 @@ from typing import ClassVar
 from mflc.errors import DecodeError, EncodeError
 
 PROTOCOL_VERSION = 1
-SCHEMA_HASH = 0x14F3FB90
+SCHEMA_HASH = 0x8F95B69F
 MAX_PAYLOAD = 520
 TABLE_CHUNK_SIZE = 512
 
@@ -1040,27 +1040,37 @@ PARAMS: dict[str, ParamInfo] = {
     "d1_dx_min": ParamInfo(26, "d1_dx_min", "q16", -327680, 327680, -13107, True, 'action axis dx: first substitute target displacement [m]'),
     "d1_dx_max": ParamInfo(27, "d1_dx_max", "q16", -327680, 327680, 13107, True, 'action axis dx: last displacement [m]'),
     "d1_dx_step": ParamInfo(28, "d1_dx_step", "q16", 66, 327680, 3277, True, 'action axis dx: step [m]'),
-    "d1_swing_kp": ParamInfo(30, "d1_swing_kp", "q16", -655360000, 655360000, 3932160, False, 'swing section PD to x_T: proportional gain [V/m]'),
-    "d1_swing_kd": ParamInfo(31, "d1_swing_kd", "q16", -655360000, 655360000, 524288, False, 'swing section PD: derivative gain on the cart velocity [V/(m/s)]'),
-    "d1_pole_kp": ParamInfo(32, "d1_pole_kp", "q16", -655360000, 655360000, -9830400, False, 'inverted section pole PD: gain on theta [V/rad] (sign per plant convention)'),
-    "d1_pole_kd": ParamInfo(33, "d1_pole_kd", "q16", -655360000, 655360000, -1310720, False, 'inverted section pole PD: gain on omega [V/(rad/s)]'),
-    "d1_cart_kp": ParamInfo(34, "d1_cart_kp", "q16", -655360000, 655360000, -655360, False, 'inverted section cart outer PD: gain on x [V/m]'),
-    "d1_cart_kd": ParamInfo(35, "d1_cart_kd", "q16", -655360000, 655360000, -786432, False, 'inverted section cart outer PD: gain on the cart velocity [V/(m/s)]'),
-    "d1_init_kp": ParamInfo(36, "d1_init_kp", "q16", -655360000, 655360000, 1966080, False, 'initialisation section PD to x_home: proportional gain [V/m]'),
-    "d1_init_kd": ParamInfo(37, "d1_init_kd", "q16", -655360000, 655360000, 655360, False, 'initialisation section PD: derivative gain [V/(m/s)]'),
-    "d1_init_damp": ParamInfo(38, "d1_init_damp", "q16", -65536000, 65536000, 0, False, 'initialisation swing attenuation: u += -init_damp * omega [V/(rad/s)]'),
-    "d1_capture": ParamInfo(39, "d1_capture", "q16", 0, 209715, 22938, False, 'swing -> inverted when |theta| < capture [rad]'),
-    "d1_release": ParamInfo(40, "d1_release", "q16", 0, 209715, 52429, False, 'inverted -> initialisation when |theta| > release [rad]'),
-    "d1_hold_ticks": ParamInfo(41, "d1_hold_ticks", "u32", 0, 1000000, 300, False, 'inverted -> initialisation after this many ticks (seed: 3 s); 0 never'),
-    "d1_max_renewals": ParamInfo(42, "d1_max_renewals", "u32", 0, 1000000, 0, False, 'swing -> initialisation after this many decisions without capture (seed 2.3.1.4: 10); 0 never'),
-    "d1_home_tol": ParamInfo(43, "d1_home_tol", "q16", 0, 655360, 3277, False, 'initialisation done when |x - x_home| <= home_tol [m]'),
-    "d1_home_v_tol": ParamInfo(44, "d1_home_v_tol", "q16", 0, 655360, 3277, False, 'and |v| <= home_v_tol [m/s]'),
-    "d1_home_w_tol": ParamInfo(45, "d1_home_w_tol", "q16", 0, 6553600, 32768, False, 'and |omega| <= home_w_tol [rad/s]'),
-    "d1_renew": ParamInfo(46, "d1_renew", "u32", 0, 2, 0, False, 'decision rule: 0 on reaching x_T, 1 at omega zero crossings, 2 every max_ticks'),
-    "d1_reach_tol": ParamInfo(47, "d1_reach_tol", "q16", 0, 655360, 1311, False, 'rule 0: x_T reached when |x - x_T| <= reach_tol [m]'),
-    "d1_max_ticks": ParamInfo(48, "d1_max_ticks", "u32", 1, 100000, 50, False, 'decision timeout (rules 0, 1) or period (rule 2) [ticks]'),
-    "d1_cx_min": ParamInfo(49, "d1_cx_min", "q16", -655360, 655360, -655360, False, 'direct constraint: x <= cx_min is a constraint encounter -> initialisation [m]'),
-    "d1_cx_max": ParamInfo(50, "d1_cx_max", "q16", -655360, 655360, 655360, False, 'direct constraint: x >= cx_max is a constraint encounter -> initialisation [m]'),
+    "d1_mode": ParamInfo(29, "d1_mode", "u32", 0, 1, 0, False, 'D1 trial sequencing: 0 continuous (subjects 2, 3: trial -> initialisation -> trial), 1 episodes (subject 1: after a trial 0 V until EPISODE start)'),
+    "d1_swing_kp": ParamInfo(30, "d1_swing_kp", "q16", -655360000, 655360000, 5242880, False, 'swing_pd: V = Kp (x_T - x) - Kd xdot; Kp [V/m]'),
+    "d1_swing_kd": ParamInfo(31, "d1_swing_kd", "q16", -655360000, 655360000, 491520, False, 'swing_pd: Kd [V s/m]'),
+    "d1_stab_k_theta": ParamInfo(32, "d1_stab_k_theta", "q16", -655360000, 655360000, 3407872, False, 'stabiliser: V = k_th theta + k_w omega + k_x (x - x_ref) + k_v xdot; k_th [V/rad]'),
+    "d1_stab_k_omega": ParamInfo(33, "d1_stab_k_omega", "q16", -655360000, 655360000, 550502, False, 'stabiliser: k_w [V s/rad]'),
+    "d1_stab_k_x": ParamInfo(34, "d1_stab_k_x", "q16", -655360000, 655360000, 1022362, False, 'stabiliser: k_x [V/m]'),
+    "d1_stab_k_xdot": ParamInfo(35, "d1_stab_k_xdot", "q16", -655360000, 655360000, 950272, False, 'stabiliser: k_v [V s/m]'),
+    "d1_init_kp": ParamInfo(36, "d1_init_kp", "q16", -655360000, 655360000, 1310720, False, 'init_control: V = Kp_i (x0 - x) - Kd_i xdot + k_att_w omega cos(theta) + k_att sin(theta); Kp_i [V/m] (also the failsafe PD hold)'),
+    "d1_init_kd": ParamInfo(37, "d1_init_kd", "q16", -655360000, 655360000, 262144, False, 'init_control: Kd_i [V s/m] (also the failsafe PD hold)'),
+    "d1_init_att_w": ParamInfo(38, "d1_init_att_w", "q16", -65536000, 65536000, 0, False, 'init_control: k_att_w [V s/rad]'),
+    "d1_init_att": ParamInfo(39, "d1_init_att", "q16", -65536000, 65536000, 262144, False, 'init_control: k_att [V]'),
+    "d1_capture": ParamInfo(40, "d1_capture", "i32", -2147483648, 2147483647, 262144350, False, 'capture region |theta| < lo and |omega| < hi, packed lo | hi << 16 (int16 each): lo [1e-3 rad], hi [1e-3 rad/s]; hi is also the over-speed threshold'),
+    "d1_over_speed_angle": ParamInfo(41, "d1_over_speed_angle", "q16", 0, 209715, 22938, False, 'over speed: |theta| < this with |omega| >= the capture speed [rad]'),
+    "d1_fall_angle": ParamInfo(42, "d1_fall_angle", "q16", 0, 209715, 52429, False, 'hold lost (fell) when |theta| > this; initialisation: upright while |theta| < this [rad]'),
+    "d1_transport_speed": ParamInfo(43, "d1_transport_speed", "q16", 0, 655360, 13107, False, "initialisation: speed of the stabiliser's reference carrying an upright pendulum to release_x [m/s]"),
+    "d1_release_x": ParamInfo(44, "d1_release_x", "q16", -655360, 655360, 0, False, 'initialisation: where the upright pendulum is released [m]'),
+    "d1_x0": ParamInfo(45, "d1_x0", "q16", -655360, 655360, 0, False, "initialisation target x0 (the initial state's cart position) [m]"),
+    "d1_done_cart": ParamInfo(46, "d1_done_cart", "i32", -2147483648, 2147483647, 3276820, False, 'init_done: |x - x0| < lo and |xdot| < hi, packed lo | hi << 16 (int16 each): lo [1e-3 m], hi [1e-3 m/s]'),
+    "d1_done_pole": ParamInfo(47, "d1_done_pole", "i32", -2147483648, 2147483647, 19660850, False, 'init_done: pi - |theta| < lo and |omega| < hi, packed lo | hi << 16 (int16 each): lo [1e-3 rad], hi [1e-3 rad/s]'),
+    "d1_renew_ticks": ParamInfo(48, "d1_renew_ticks", "u32", 0, 2147483647, 9830420, False, 'knowledge renewal at a bottom crossing >= lo ticks after the last decision, at the latest hi ticks after it; packed lo | hi << 16 [ticks], hi >= 1'),
+    "d1_hold_ticks": ParamInfo(49, "d1_hold_ticks", "u32", 0, 1000000, 300, False, 'success: the stabiliser holds the capture this many ticks (success_hold_s / 0.01 s) [ticks]'),
+    "d1_trial_ticks": ParamInfo(50, "d1_trial_ticks", "u32", 1, 10000000, 2000, False, 'trial (episode) time limit [ticks]'),
+    "d1_renewal_limit": ParamInfo(51, "d1_renewal_limit", "u32", 0, 1000000, 10, False, 'continuous mode: the trial ends (renewals, bootstrapping) when a renewal is due after this many decisions; 0 none [decisions]'),
+    "d1_init_ticks": ParamInfo(52, "d1_init_ticks", "u32", 1, 10000000, 3000, False, "initialisation time limit; beyond it 0 V and 'operator reset needed' (TEXT 8, ACT_CART flags bit4) [ticks]"),
+    "d1_learn_range": ParamInfo(53, "d1_learn_range", "i32", -2147483648, 2147483647, 65600536, False, 'learning range lo <= x <= hi (outside: trial ends, range), packed lo | hi << 16 (int16 each) [1e-3 m]'),
+    "d1_cart_range": ParamInfo(54, "d1_cart_range", "i32", -2147483648, 2147483647, 0, False, 'direct constraint: cart interval lo < x < hi, packed lo | hi << 16 (int16 each) [1e-3 m]; lo >= hi: none'),
+    "d1_tip1_x": ParamInfo(55, "d1_tip1_x", "i32", -2147483648, 2147483647, 0, False, 'indirect constraint box 1: tip x in (lo, hi), packed lo | hi << 16 (int16 each) [1e-3 m]; lo >= hi: no box'),
+    "d1_tip1_y": ParamInfo(56, "d1_tip1_y", "i32", -2147483648, 2147483647, 0, False, 'box 1: tip height l cos(theta) in (lo, hi), packed lo | hi << 16 [1e-3 m]'),
+    "d1_tip2_x": ParamInfo(57, "d1_tip2_x", "i32", -2147483648, 2147483647, 0, False, 'indirect constraint box 2: tip x in (lo, hi), packed [1e-3 m]; lo >= hi: no box'),
+    "d1_tip2_y": ParamInfo(58, "d1_tip2_y", "i32", -2147483648, 2147483647, 0, False, 'box 2: tip height in (lo, hi), packed [1e-3 m]'),
+    "d1_pole_length": ParamInfo(59, "d1_pole_length", "q16", 0, 655360, 26214, False, 'pole length l for the tip position (x + l sin theta, l cos theta) [m]'),
 }
 PARAMS_BY_ID: dict[int, ParamInfo] = {p.id: p for p in PARAMS.values()}
 
