@@ -24,7 +24,7 @@ SECTIONS = {0: "idle", 1: "swing", 2: "inverted", 3: "init", 4: "lean", 5: "safe
 POLICIES = {"greedy": 0, "epsilon": 1, "roulette": 2}
 
 
-def _open(firmware: str, realtime: bool):
+def _open(firmware: str, realtime: bool, pin: int | None):
     from mflc.link.client import FirmwareClient, open_firmware
 
     if firmware == "qemu" and realtime:
@@ -32,14 +32,14 @@ def _open(firmware: str, realtime: bool):
         from hil_sim.firmware_proc import QemuFirmware
         from mflc.link.transport import ProcessTransport
 
-        fw = FirmwareClient(ProcessTransport(QemuFirmware(icount=None)))
+        fw = FirmwareClient(ProcessTransport(QemuFirmware(icount=None, pin_cpu=pin)))
         try:
             fw.hello()
         except BaseException:
             fw.close()
             raise
         return fw
-    return open_firmware(firmware)
+    return open_firmware(firmware, pin_cpu=pin)
 
 
 def cmd_cart(args: argparse.Namespace) -> dict:
@@ -55,7 +55,11 @@ def cmd_cart(args: argparse.Namespace) -> dict:
         sensors = SensorModel(4, noise_std=args.noise, seed=args.noise_seed)
     policy = M.Policy(POLICIES[args.policy])
     summary: dict = {"firmware": args.firmware, "mode": "realtime" if args.realtime else "lockstep"}
-    with _open(args.firmware, args.realtime) as fw:
+    if args.pin is not None:
+        from hil_sim.firmware_proc import pin_self
+
+        pin_self(args.pin)  # simulator and firmware on one core: several times faster on small VMs
+    with _open(args.firmware, args.realtime, args.pin) as fw:
         summary["board"], summary["design"] = fw.info.board, fw.info.design
         bridge = CartBridge(plant, fw, sensors, heartbeat_every=args.heartbeat_every)
         n = int(round(args.seconds / 0.01))
@@ -117,6 +121,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     c.add_argument("--theta0", type=float, default=math.pi, help="start pole angle [rad] (pi: hanging)")
     c.add_argument("--track-limit", type=float, default=1.0, help="rail end |x| [m]; the run stops there")
     c.add_argument("--heartbeat-every", type=int, default=20, help="ticks between HEARTBEATs")
+    c.add_argument("--pin", type=int, metavar="CPU", help="pin this process and a started firmware to one CPU")
     c.add_argument("--json", action="store_true", help="print the summary as JSON")
     args = ap.parse_args(argv)
     try:

@@ -203,6 +203,9 @@ class _Bridge:
     def _rt_apply(self, act: M.Message | None) -> None:  # pragma: no cover - per bridge
         raise NotImplementedError
 
+    def _rt_arrived(self, act: M.Message) -> None:
+        """Sees every actuator frame of a real-time run as it arrives (not only the latest per period)."""
+
     def run_realtime(self, seconds: float, *, policy: M.Policy = M.Policy.GREEDY, epsilon: float = 0.0,
                      seed: int = 0, spin_s: float = 0.001, restore_mode: M.Mode = M.Mode.LOCKSTEP,
                      callback: Callable[[int, M.Message | None], None] | None = None) -> RealtimeStats:
@@ -233,6 +236,7 @@ class _Bridge:
                 received += 1
                 arrivals.append(now)
                 latest = m
+                self._rt_arrived(m)
                 t = m.tick  # type: ignore[attr-defined]
                 if t == last_tick:
                     repeated += 1
@@ -386,6 +390,7 @@ class RobotBridge(_Bridge):
         self.collision = False
         self.terminated = False
         self.commands = 0
+        self._rt_new: M.Message | None = None
 
     def hil_frame(self) -> M.HilRobotMsg:
         """The sensor frame for this tick, from the tracked pose."""
@@ -463,12 +468,19 @@ class RobotBridge(_Bridge):
     def _rt_sensor_msg(self, tick: int) -> M.Message:
         return self.hil_frame()
 
+    def _rt_arrived(self, act: M.Message) -> None:
+        if act.flags & 8:  # type: ignore[attr-defined]
+            self._rt_new = act  # a new command, even if a later frame of the same period supersedes it
+
     def _rt_apply(self, act: M.Message | None) -> None:
-        if act is None:
+        new, self._rt_new = self._rt_new, None
+        if new is not None and not (act is not None and act.flags & 1):  # type: ignore[attr-defined]
+            act = new
+        elif act is None:
             act = M.ActRobotMsg(tick=0, rotation=0, travel=0, flags=0)
-        elif getattr(self, "_rt_last_act_tick", None) == act.tick:  # type: ignore[attr-defined]
-            act = M.ActRobotMsg(tick=act.tick, rotation=act.rotation, travel=act.travel, flags=act.flags & ~8)  # type: ignore[attr-defined]
-        self._rt_last_act_tick = act.tick  # type: ignore[attr-defined]
+        else:  # the latest frame again, or one that repeats the command: not a new command
+            act = M.ActRobotMsg(tick=act.tick, rotation=act.rotation, travel=act.travel,  # type: ignore[attr-defined]
+                                flags=act.flags & ~8)  # type: ignore[attr-defined]
         self._apply(act)  # type: ignore[arg-type]
 
 

@@ -269,6 +269,16 @@ def test_robot_lockstep_with_the_firmware(native_fw):
     assert np.hypot(*robot.pose[:2]) > 0.05  # and the robot moved
 
 
+def test_robot_realtime_with_the_firmware(native_fw):
+    _design_or_skip(native_fw, "D3_ROBOT")
+    robot = MobileRobot(seed=4)
+    native_fw.set_mode(M.Mode.LOCKSTEP, M.Policy.ROULETTE, seed=5)
+    native_fw.episode(1, 1, target=(4.0, 0.0))
+    b = RobotBridge(robot, native_fw, goal=(4.0, 0.0))
+    st = b.run_realtime(1.5, policy=M.Policy.ROULETTE, seed=5)
+    assert st.received > 0 and b.commands >= 1
+
+
 # ---------------------------------------------------------------------------------------------- drone
 
 
@@ -361,6 +371,7 @@ def test_drone_realtime_against_a_sitl_over_udp(native_fw):
         port = s.getsockname()[1]
     v = MavlinkVehicle(Quadrotor(seed=1, bounds_m=10.0), f"udpout:127.0.0.1:{port}")
     v.reset(options={"position": (0.0, 0.0), "altitude_m": 1.0})
+    v.set_param("COM_OF_LOSS_T", 5.0)  # a stalled test machine must not end offboard
     v.start()
     b = None
     try:
