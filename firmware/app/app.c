@@ -33,8 +33,27 @@ static size_t bounded_strlen(const char *s, size_t max)
 
 /* ------------------------------------------------------------------------------------------ parameters */
 
+/* Parameter id -> index + 1 (0: none) for ids below 256, filled on first use: app_param() runs several times
+ * per tick and a linear search of the schema's list cost hundreds of instructions (docs/BENCHMARKS.md). */
+static uint8_t g_param_slot[256];
+static bool g_param_slot_ready;
+
 static int param_index(uint16_t id)
 {
+    if (MFLC_PARAM_COUNT < 255u) {
+        if (!g_param_slot_ready) {
+            for (unsigned i = 0; i < MFLC_PARAM_COUNT; i++) {
+                uint16_t pid = mflc_params[i].id;
+                if (pid < 256u && g_param_slot[pid] == 0u) {
+                    g_param_slot[pid] = (uint8_t)(i + 1u); /* the first entry of an id, as the search finds */
+                }
+            }
+            g_param_slot_ready = true;
+        }
+        if (id < 256u) {
+            return (int)g_param_slot[id] - 1;
+        }
+    }
     for (unsigned i = 0; i < MFLC_PARAM_COUNT; i++) {
         if (mflc_params[i].id == id) {
             return (int)i;
@@ -52,6 +71,12 @@ int32_t app_param(const app_t *a, uint16_t id)
 
 q16_t app_from_raw(int32_t v, int32_t div)
 {
+    if (v > -32768 && v < 32768 && div > 0 && div <= 65536) {
+        /* the HIL fields are int16: the same rounding in 32 bits (|n| + div / 2 < 2^31), one hardware divide
+         * instead of a 64-bit library division */
+        int32_t n32 = v * 65536;
+        return (n32 >= 0 ? n32 + div / 2 : n32 - div / 2) / div;
+    }
     int64_t n = (int64_t)v * 65536;
     int64_t q = (n >= 0 ? n + div / 2 : n - div / 2) / div;
     return q16_sat32(q);
@@ -658,7 +683,15 @@ static void handle(app_t *a)
             send_error(a, m->id, MFLC_ERROR_STATE, a->design ? a->design->sensor_msg : 0u);
             return;
         }
-        a->sensor = *m;
+        /* the id and the one member: the union is large, the sensor members are 10-20 bytes */
+        a->sensor.id = m->id;
+        if (m->id == MFLC_MSG_HIL_CART) {
+            a->sensor.u.hil_cart = m->u.hil_cart;
+        } else if (m->id == MFLC_MSG_HIL_DRONE) {
+            a->sensor.u.hil_drone = m->u.hil_drone;
+        } else {
+            a->sensor.u.hil_robot = m->u.hil_robot;
+        }
         a->have_sensors = true;
         if (a->mode != MFLC_MODE_FREE_RUN) {
             run_tick(a); /* lockstep: exactly one tick per sensor frame (IDLE answers with a safe output) */
