@@ -166,6 +166,9 @@ const app_design_t *design_for(uint32_t design)
 {
     switch (design) {
     case MFLC_DESIGN_D1_SWINGUP: return &app_design_d1;
+    case MFLC_DESIGN_D2_LEAN: return &app_design_d2_lean;
+    case MFLC_DESIGN_D2_DRONE: return &app_design_d2_drone;
+    case MFLC_DESIGN_D3_ROBOT: return &app_design_d3;
     default: return NULL;
     }
 }

@@ -55,6 +55,48 @@ typedef struct {
     d1_ctrl_t ctrl;
 } app_d1_t;
 
+/* D2 lean (seed 3.2) state: one operation = one selection in each knowledge, then the V_out-budgeted PD. */
+typedef struct {
+    disc_axis_t axes[2];         /* theta_T (state axis), V_out (action axis) */
+    d2_lean_t ctrl;
+    bool pending;                /* select the operation on the next running tick */
+    bool have_op;                /* an operation was selected; its experience is due at EPISODE end */
+    uint32_t sel[2];             /* flat selections k = i_theta * n_vout + i_vout in tables 0 and 1 */
+    int16_t x_start;             /* x at the selection [1e-4 m] */
+    int16_t target_mm;           /* x_T of the EPISODE start [1e-3 m] (later EPISODE commands carry their own) */
+    uint16_t phase_ticks[2];     /* ticks run in ACCEL, DECEL */
+    uint16_t op_ticks;           /* ticks since the selection */
+    bool guard_hit;              /* the constraint guard tripped during the operation */
+} app_d2l_t;
+
+/* D2 drone (seed 3.3) state: three sparse knowledges over (x, y, vx, vy), decisions every renew ticks. */
+typedef struct {
+    disc_axis_t axes[5];         /* x, y, vx, vy (state, vx/vy share d2d_v_*), theta_T (action) */
+    d2_drone_config_t cfg;
+    d2_drone_t ctrl;
+    bool have_prev;              /* a decision awaits its experience records */
+    uint32_t prev_state;
+    uint16_t prev_act[3];        /* roll, pitch, yaw action indices */
+    int16_t prev_dist_mm;        /* goal distance at the previous decision [1e-3 m] */
+    int16_t goal_mm[2];          /* goal x, y of the EPISODE start [1e-3 m] */
+    uint8_t mode;                /* D2_DRONE_LEARNED / D2_DRONE_PD of the last tick */
+} app_d2d_t;
+
+/* D3 (chapter 4) state: two dense agents merged by d3_merge, one command per decision. */
+typedef struct {
+    disc_axis_t axes[4];         /* dG, dO (state axes of tables 0, 1), rotation, travel (action axes) */
+    uint32_t n_travel;           /* travel grid points (action k = i_rot * n_travel + i_travel) */
+    bool pending;                /* decide on the next running tick whatever the done flag */
+    bool stopped;                /* EPISODE end: no new command until the next start */
+    bool have_prev;
+    uint32_t prev_state[2];      /* state of each agent at the previous decision */
+    uint16_t prev_action;
+    uint8_t prev_source;         /* K of the executed action */
+    int16_t prev_goal_mm, prev_obst_mm;
+    bool collided;               /* HIL_ROBOT collision bit seen since the previous decision */
+    q16_t rot, travel;           /* command in progress */
+} app_d3_t;
+
 /* One firmware instance. */
 typedef struct {
     mflc_deframer_t rx;
@@ -89,6 +131,9 @@ typedef struct {
     /* the running design's own state */
     union {
         app_d1_t d1;
+        app_d2l_t d2l;
+        app_d2d_t d2d;
+        app_d3_t d3;
     } u;
 } app_t;
 

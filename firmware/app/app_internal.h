@@ -15,6 +15,9 @@ struct app_design {
 
 const app_design_t *design_for(uint32_t design);
 extern const app_design_t app_design_d1;
+extern const app_design_t app_design_d2_lean;
+extern const app_design_t app_design_d2_drone;
+extern const app_design_t app_design_d3;
 
 /* Parameter value by id (raw: Q16.16 for q16 parameters). */
 int32_t app_param(const app_t *a, uint16_t id);

@@ -17,7 +17,7 @@ extern "C" {
 #endif
 
 #define MFLC_PROTOCOL_VERSION 1u
-#define MFLC_SCHEMA_HASH 0x8F95B69Fu
+#define MFLC_SCHEMA_HASH 0x4A5A2C53u
 #define MFLC_MAX_PAYLOAD 520u
 #define MFLC_TABLE_CHUNK_SIZE 512u
 #define MFLC_MSG_COUNT 25u
@@ -426,7 +426,49 @@ enum mflc_param_type { MFLC_PARAM_I32 = 0, MFLC_PARAM_Q16 = 1, MFLC_PARAM_U32 = 
 #define MFLC_PARAM_D1_TIP2_X 57u /* indirect constraint box 2: tip x in (lo, hi), packed [1e-3 m]; lo >= hi: no box */
 #define MFLC_PARAM_D1_TIP2_Y 58u /* box 2: tip height in (lo, hi), packed [1e-3 m] */
 #define MFLC_PARAM_D1_POLE_LENGTH 59u /* pole length l for the tip position (x + l sin theta, l cos theta) [m] */
-#define MFLC_PARAM_COUNT 50u
+#define MFLC_PARAM_D2L_TH_MIN 60u /* D2 lean state axis theta_T: first grid point [rad] (Table 3.2) */
+#define MFLC_PARAM_D2L_TH_MAX 61u /* D2 lean state axis theta_T: last grid point [rad] */
+#define MFLC_PARAM_D2L_TH_STEP 62u /* D2 lean state axis theta_T: grid step [rad] */
+#define MFLC_PARAM_D2L_V_MIN 63u /* D2 lean action axis V_out (sum of |V| per sample): first grid point [V] */
+#define MFLC_PARAM_D2L_V_MAX 64u /* D2 lean action axis V_out: last grid point [V] */
+#define MFLC_PARAM_D2L_V_STEP 65u /* D2 lean action axis V_out: grid step [V] */
+#define MFLC_PARAM_D2L_KP 66u /* D2 lean PD (fig. 3.7) gain on theta_T - theta [V/rad]: V = -kp (theta_T - theta) ... sign per plant convention */
+#define MFLC_PARAM_D2L_KD 67u /* D2 lean PD gain on omega [V/(rad/s)]: D = -kd * omega */
+#define MFLC_PARAM_D2D_X_MIN 80u /* D2 drone state axis x: first grid point [m] (Table 3.5) */
+#define MFLC_PARAM_D2D_X_MAX 81u /* D2 drone state axis x: last grid point [m] */
+#define MFLC_PARAM_D2D_X_STEP 82u /* D2 drone state axis x: grid step [m] */
+#define MFLC_PARAM_D2D_Y_MIN 83u /* D2 drone state axis y: first grid point [m] */
+#define MFLC_PARAM_D2D_Y_MAX 84u /* D2 drone state axis y: last grid point [m] */
+#define MFLC_PARAM_D2D_Y_STEP 85u /* D2 drone state axis y: grid step [m] */
+#define MFLC_PARAM_D2D_V_MIN 86u /* D2 drone state axes vx and vy: first grid point [m/s] */
+#define MFLC_PARAM_D2D_V_MAX 87u /* D2 drone state axes vx and vy: last grid point [m/s] */
+#define MFLC_PARAM_D2D_V_STEP 88u /* D2 drone state axes vx and vy: grid step [m/s] */
+#define MFLC_PARAM_D2D_A_MIN 89u /* D2 drone action axis target angle theta_T: first grid point [rad] */
+#define MFLC_PARAM_D2D_A_MAX 90u /* D2 drone action axis theta_T: last grid point [rad] */
+#define MFLC_PARAM_D2D_A_STEP 91u /* D2 drone action axis theta_T: grid step [rad] */
+#define MFLC_PARAM_D2D_X_KP 92u /* D2 drone PD near the goal: pitch = kp (x_goal - x) - kd vx [rad/m] (NED plant: +pitch accelerates -x) */
+#define MFLC_PARAM_D2D_X_KD 93u /* D2 drone PD: pitch derivative gain on vx [rad/(m/s)] */
+#define MFLC_PARAM_D2D_Y_KP 94u /* D2 drone PD near the goal: roll = kp (y_goal - y) - kd vy [rad/m] (+roll accelerates +y) */
+#define MFLC_PARAM_D2D_Y_KD 95u /* D2 drone PD: roll derivative gain on vy [rad/(m/s)] */
+#define MFLC_PARAM_D2D_CAPTURE 96u /* D2 drone: PD control within this distance of the goal [m] (seed 3.3.3: 1 m) */
+#define MFLC_PARAM_D2D_RENEW 97u /* D2 drone: target angles renewed every this many ticks (seed: 1 s = 100) */
+#define MFLC_PARAM_D2D_MAX_ANGLE 98u /* D2 drone: |roll|, |pitch|, |yaw| target limit [rad] */
+#define MFLC_PARAM_D2D_YAW_HOLD 99u /* D2 drone: yaw target in PD mode and failsafe [rad] */
+#define MFLC_PARAM_D2D_THRUST 100u /* D2 drone: collective thrust of ACT_DRONE (0..1; 0.5 hover, the vehicle holds z = 1 m) */
+#define MFLC_PARAM_D3_G_MIN 110u /* D3 goal agent state axis dG: first grid point [m] (Table 4.2) */
+#define MFLC_PARAM_D3_G_MAX 111u /* D3 state axis dG: last grid point [m] */
+#define MFLC_PARAM_D3_G_STEP 112u /* D3 state axis dG: grid step [m] */
+#define MFLC_PARAM_D3_O_MIN 113u /* D3 obstacle agent state axis dO: first grid point [m] */
+#define MFLC_PARAM_D3_O_MAX 114u /* D3 state axis dO: last grid point [m] */
+#define MFLC_PARAM_D3_O_STEP 115u /* D3 state axis dO: grid step [m] */
+#define MFLC_PARAM_D3_ROT_MIN 116u /* D3 action axis rotation (major): first grid point [rad] */
+#define MFLC_PARAM_D3_ROT_MAX 117u /* D3 action axis rotation: last grid point [rad] */
+#define MFLC_PARAM_D3_ROT_STEP 118u /* D3 action axis rotation: grid step [rad] */
+#define MFLC_PARAM_D3_TR_MIN 119u /* D3 action axis travel (minor): first grid point [m] */
+#define MFLC_PARAM_D3_TR_MAX 120u /* D3 action axis travel: last grid point [m] */
+#define MFLC_PARAM_D3_TR_STEP 121u /* D3 action axis travel: grid step [m] */
+#define MFLC_PARAM_D3_GOAL_RADIUS 122u /* D3: EXPERIENCE success bit when goal_dist <= goal_radius [m] */
+#define MFLC_PARAM_COUNT 92u
 
 typedef struct {
     uint16_t id;

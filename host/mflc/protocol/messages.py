@@ -13,7 +13,7 @@ from typing import ClassVar
 from mflc.errors import DecodeError, EncodeError
 
 PROTOCOL_VERSION = 1
-SCHEMA_HASH = 0x8F95B69F
+SCHEMA_HASH = 0x4A5A2C53
 MAX_PAYLOAD = 520
 TABLE_CHUNK_SIZE = 512
 
@@ -1071,6 +1071,48 @@ PARAMS: dict[str, ParamInfo] = {
     "d1_tip2_x": ParamInfo(57, "d1_tip2_x", "i32", -2147483648, 2147483647, 0, False, 'indirect constraint box 2: tip x in (lo, hi), packed [1e-3 m]; lo >= hi: no box'),
     "d1_tip2_y": ParamInfo(58, "d1_tip2_y", "i32", -2147483648, 2147483647, 0, False, 'box 2: tip height in (lo, hi), packed [1e-3 m]'),
     "d1_pole_length": ParamInfo(59, "d1_pole_length", "q16", 0, 655360, 26214, False, 'pole length l for the tip position (x + l sin theta, l cos theta) [m]'),
+    "d2l_th_min": ParamInfo(60, "d2l_th_min", "q16", -209715, 209715, -65536, True, 'D2 lean state axis theta_T: first grid point [rad] (Table 3.2)'),
+    "d2l_th_max": ParamInfo(61, "d2l_th_max", "q16", -209715, 209715, 65536, True, 'D2 lean state axis theta_T: last grid point [rad]'),
+    "d2l_th_step": ParamInfo(62, "d2l_th_step", "q16", 66, 209715, 3277, True, 'D2 lean state axis theta_T: grid step [rad]'),
+    "d2l_v_min": ParamInfo(63, "d2l_v_min", "q16", 0, 655360000, 0, True, 'D2 lean action axis V_out (sum of |V| per sample): first grid point [V]'),
+    "d2l_v_max": ParamInfo(64, "d2l_v_max", "q16", 0, 655360000, 6553600, True, 'D2 lean action axis V_out: last grid point [V]'),
+    "d2l_v_step": ParamInfo(65, "d2l_v_step", "q16", 66, 655360000, 1310720, True, 'D2 lean action axis V_out: grid step [V]'),
+    "d2l_kp": ParamInfo(66, "d2l_kp", "q16", -655360000, 655360000, -45875200, False, 'D2 lean PD (fig. 3.7) gain on theta_T - theta [V/rad]: V = -kp (theta_T - theta) ... sign per plant convention'),
+    "d2l_kd": ParamInfo(67, "d2l_kd", "q16", -655360000, 655360000, -917504, False, 'D2 lean PD gain on omega [V/(rad/s)]: D = -kd * omega'),
+    "d2d_x_min": ParamInfo(80, "d2d_x_min", "q16", -6553600, 6553600, -655360, True, 'D2 drone state axis x: first grid point [m] (Table 3.5)'),
+    "d2d_x_max": ParamInfo(81, "d2d_x_max", "q16", -6553600, 6553600, 655360, True, 'D2 drone state axis x: last grid point [m]'),
+    "d2d_x_step": ParamInfo(82, "d2d_x_step", "q16", 66, 6553600, 131072, True, 'D2 drone state axis x: grid step [m]'),
+    "d2d_y_min": ParamInfo(83, "d2d_y_min", "q16", -6553600, 6553600, -655360, True, 'D2 drone state axis y: first grid point [m]'),
+    "d2d_y_max": ParamInfo(84, "d2d_y_max", "q16", -6553600, 6553600, 655360, True, 'D2 drone state axis y: last grid point [m]'),
+    "d2d_y_step": ParamInfo(85, "d2d_y_step", "q16", 66, 6553600, 131072, True, 'D2 drone state axis y: grid step [m]'),
+    "d2d_v_min": ParamInfo(86, "d2d_v_min", "q16", -6553600, 6553600, -655360, True, 'D2 drone state axes vx and vy: first grid point [m/s]'),
+    "d2d_v_max": ParamInfo(87, "d2d_v_max", "q16", -6553600, 6553600, 655360, True, 'D2 drone state axes vx and vy: last grid point [m/s]'),
+    "d2d_v_step": ParamInfo(88, "d2d_v_step", "q16", 66, 6553600, 131072, True, 'D2 drone state axes vx and vy: grid step [m/s]'),
+    "d2d_a_min": ParamInfo(89, "d2d_a_min", "q16", -98304, 98304, -16384, True, 'D2 drone action axis target angle theta_T: first grid point [rad]'),
+    "d2d_a_max": ParamInfo(90, "d2d_a_max", "q16", -98304, 98304, 16384, True, 'D2 drone action axis theta_T: last grid point [rad]'),
+    "d2d_a_step": ParamInfo(91, "d2d_a_step", "q16", 66, 98304, 3277, True, 'D2 drone action axis theta_T: grid step [rad]'),
+    "d2d_x_kp": ParamInfo(92, "d2d_x_kp", "q16", -6553600, 6553600, -9830, False, 'D2 drone PD near the goal: pitch = kp (x_goal - x) - kd vx [rad/m] (NED plant: +pitch accelerates -x)'),
+    "d2d_x_kd": ParamInfo(93, "d2d_x_kd", "q16", -6553600, 6553600, -19661, False, 'D2 drone PD: pitch derivative gain on vx [rad/(m/s)]'),
+    "d2d_y_kp": ParamInfo(94, "d2d_y_kp", "q16", -6553600, 6553600, 9830, False, 'D2 drone PD near the goal: roll = kp (y_goal - y) - kd vy [rad/m] (+roll accelerates +y)'),
+    "d2d_y_kd": ParamInfo(95, "d2d_y_kd", "q16", -6553600, 6553600, 19661, False, 'D2 drone PD: roll derivative gain on vy [rad/(m/s)]'),
+    "d2d_capture": ParamInfo(96, "d2d_capture", "q16", 0, 6553600, 65536, False, 'D2 drone: PD control within this distance of the goal [m] (seed 3.3.3: 1 m)'),
+    "d2d_renew": ParamInfo(97, "d2d_renew", "u32", 1, 100000, 100, False, 'D2 drone: target angles renewed every this many ticks (seed: 1 s = 100)'),
+    "d2d_max_angle": ParamInfo(98, "d2d_max_angle", "q16", 0, 98304, 16384, False, 'D2 drone: |roll|, |pitch|, |yaw| target limit [rad]'),
+    "d2d_yaw_hold": ParamInfo(99, "d2d_yaw_hold", "q16", -209715, 209715, 0, False, 'D2 drone: yaw target in PD mode and failsafe [rad]'),
+    "d2d_thrust": ParamInfo(100, "d2d_thrust", "q16", 0, 65536, 32768, False, 'D2 drone: collective thrust of ACT_DRONE (0..1; 0.5 hover, the vehicle holds z = 1 m)'),
+    "d3_g_min": ParamInfo(110, "d3_g_min", "q16", -6553600, 6553600, -655360, True, 'D3 goal agent state axis dG: first grid point [m] (Table 4.2)'),
+    "d3_g_max": ParamInfo(111, "d3_g_max", "q16", -6553600, 6553600, 655360, True, 'D3 state axis dG: last grid point [m]'),
+    "d3_g_step": ParamInfo(112, "d3_g_step", "q16", 66, 6553600, 131072, True, 'D3 state axis dG: grid step [m]'),
+    "d3_o_min": ParamInfo(113, "d3_o_min", "q16", -6553600, 6553600, -131072, True, 'D3 obstacle agent state axis dO: first grid point [m]'),
+    "d3_o_max": ParamInfo(114, "d3_o_max", "q16", -6553600, 6553600, 131072, True, 'D3 state axis dO: last grid point [m]'),
+    "d3_o_step": ParamInfo(115, "d3_o_step", "q16", 66, 6553600, 32768, True, 'D3 state axis dO: grid step [m]'),
+    "d3_rot_min": ParamInfo(116, "d3_rot_min", "q16", -209715, 209715, -65536, True, 'D3 action axis rotation (major): first grid point [rad]'),
+    "d3_rot_max": ParamInfo(117, "d3_rot_max", "q16", -209715, 209715, 65536, True, 'D3 action axis rotation: last grid point [rad]'),
+    "d3_rot_step": ParamInfo(118, "d3_rot_step", "q16", 66, 209715, 32768, True, 'D3 action axis rotation: grid step [rad]'),
+    "d3_tr_min": ParamInfo(119, "d3_tr_min", "q16", 0, 655360, 6554, True, 'D3 action axis travel (minor): first grid point [m]'),
+    "d3_tr_max": ParamInfo(120, "d3_tr_max", "q16", 0, 655360, 32768, True, 'D3 action axis travel: last grid point [m]'),
+    "d3_tr_step": ParamInfo(121, "d3_tr_step", "q16", 66, 655360, 13107, True, 'D3 action axis travel: grid step [m]'),
+    "d3_goal_radius": ParamInfo(122, "d3_goal_radius", "q16", 0, 655360, 19661, False, 'D3: EXPERIENCE success bit when goal_dist <= goal_radius [m]'),
 }
 PARAMS_BY_ID: dict[int, ParamInfo] = {p.id: p for p in PARAMS.values()}
 

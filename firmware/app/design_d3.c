@@ -1,0 +1,184 @@
+/* design_d3.c - D3 (chapter 4): compound function of goal attainment and obstacle avoidance, mobile robot.
+ *
+ * Table 0 is the goal agent Q1(dG, A), dG on d3_g_* (Table 4.2: -10..10 m step 2 -> 11 states); table 1 the
+ * obstacle agent Q2(dO, A), dO on d3_o_* (-2..2 m step 0.5 -> 9). Both share the action space A =
+ * rotation (d3_rot_*: -1..1 rad step 0.5, 5) x travel (d3_tr_*: 0.1..0.5 m step 0.2, 3), row-major with
+ * the rotation major: k = i_rot * n_travel + i_travel (15 actions). Values are Q3.12 in [0, 1].
+ * Recognition from HIL_ROBOT (the host trainer mirrors it):
+ *     dG = +goal_dist if goal_bearing >= 0 (goal on the left, counter-clockwise side), else -goal_dist;
+ *     dO = +obst_dist if obst_bearing >= 0, else -obst_dist     (clearances beyond 2 m fall in the edge bins).
+ * A decision is taken on the first running tick after EPISODE start and on every tick whose HIL_ROBOT
+ * flags bit0 (previous command done) is set: d3_merge (eq. 4.7-4.9) builds Q_All = min(Q1, Q2) and
+ * K per action; the configured policy is applied to the Q_All row (greedy = d3_merge's argmax, ties to the
+ * lowest action) and the executed action's source K is reported. ACT_ROBOT carries the command every tick,
+ * flags bit3 on the deciding tick; failsafe: zero command, bit0. EXPERIENCE: one record per decision for
+ * the previous one with table_id = K (only the source agent is updated, eq. 4.9).
+ */
+#include <string.h>
+
+#include "app_internal.h"
+
+#define P(id) app_param(a, MFLC_PARAM_##id)
+
+static int d3_configure(app_t *a)
+{
+    app_d3_t *d = &a->u.d3;
+    int rc;
+    d->axes[0] = (disc_axis_t){P(D3_G_MIN), P(D3_G_MAX), P(D3_G_STEP)};
+    d->axes[1] = (disc_axis_t){P(D3_O_MIN), P(D3_O_MAX), P(D3_O_STEP)};
+    d->axes[2] = (disc_axis_t){P(D3_ROT_MIN), P(D3_ROT_MAX), P(D3_ROT_STEP)};
+    d->axes[3] = (disc_axis_t){P(D3_TR_MIN), P(D3_TR_MAX), P(D3_TR_STEP)};
+    uint32_t nrot, ntr;
+    if ((rc = disc_axis_bins(&d->axes[2], &nrot)) < 0 || (rc = disc_axis_bins(&d->axes[3], &ntr)) < 0) {
+        return rc;
+    }
+    if (nrot * ntr > QTABLE_MAX_ACTIONS) {
+        return MFLC_ERR_ARG;
+    }
+    d->n_travel = ntr;
+    for (unsigned t = 0; t < 2u; t++) {
+        uint32_t ns, h;
+        if ((rc = disc_axis_bins(&d->axes[t], &ns)) < 0 || (rc = disc_hash(&d->axes[t], 1, &d->axes[2], 2, &h)) < 0 ||
+            (rc = app_table_init(a, t, QTABLE_KIND_DENSE, ns, nrot * ntr, h)) < 0) {
+            return rc;
+        }
+    }
+    return MFLC_OK;
+}
+
+static void d3_reset(app_t *a)
+{
+    app_d3_t *d = &a->u.d3;
+    d->pending = true;
+    d->stopped = false;
+    d->have_prev = false;
+    d->collided = false;
+    d->rot = d->travel = 0;
+}
+
+/* Agent states (table 0: dG, table 1: dO) of a HIL_ROBOT frame. */
+static void d3_states(const app_d3_t *d, const mflc_hil_robot_t *in, uint32_t st[2])
+{
+    q16_t g = app_from_raw(in->goal_dist, 1000), o = app_from_raw(in->obst_dist, 1000);
+    q16_t v[2] = {in->goal_bearing >= 0 ? g : q16_neg(g), in->obst_bearing >= 0 ? o : q16_neg(o)};
+    for (unsigned t = 0; t < 2u; t++) {
+        if (disc_axis_index(&d->axes[t], v[t], &st[t]) < 0) {
+            st[t] = 0;
+        }
+    }
+}
+
+/* Experience of the previous decision ending at this frame (next_action 0xFFFF: terminal). */
+static void d3_experience(app_t *a, const mflc_hil_robot_t *in, const uint32_t st[2], uint16_t next_action,
+                          uint8_t events)
+{
+    app_d3_t *d = &a->u.d3;
+    if (!d->have_prev) {
+        return;
+    }
+    if (d->collided || (in->flags & 2u)) {
+        events |= APP_EV_COLLISION;
+    }
+    if (app_from_raw(in->goal_dist, 1000) <= P(D3_GOAL_RADIUS)) {
+        events |= APP_EV_SUCCESS;
+    }
+    int16_t raw[11] = {in->goal_dist,
+                       in->goal_bearing,
+                       in->obst_dist,
+                       in->obst_bearing,
+                       (int16_t)((in->flags & 2u) || d->collided ? 1 : 0),
+                       d->prev_goal_mm,
+                       d->prev_obst_mm,
+                       (int16_t)d->prev_state[0],
+                       (int16_t)d->prev_state[1],
+                       (int16_t)st[0],
+                       (int16_t)st[1]};
+    uint8_t k = d->prev_source;
+    app_send_experience(a, k, d->prev_state[k], d->prev_action, st[k], next_action, events, raw, 11);
+}
+
+static void d3_end(app_t *a, uint8_t why)
+{
+    app_d3_t *d = &a->u.d3;
+    const mflc_hil_robot_t *in = &a->sensor.u.hil_robot;
+    uint32_t st[2];
+    d3_states(d, in, st);
+    d3_experience(a, in, st, 0xFFFFu, (uint8_t)(APP_EV_END | why));
+    d->have_prev = false;
+    d->pending = false;
+    d->stopped = true;
+    d->rot = d->travel = 0; /* the next command comes with the next EPISODE start */
+}
+
+static void d3_tick(app_t *a, bool running)
+{
+    app_d3_t *d = &a->u.d3;
+    const mflc_hil_robot_t *in = &a->sensor.u.hil_robot;
+    uint8_t flags = 0;
+    if (in->flags & 2u) {
+        d->collided = true;
+    }
+    bool safe = failsafe_active(&a->fs);
+    if (running && !safe && !d->stopped && (d->pending || (in->flags & 1u)) && a->n_tables >= 2u) {
+        d->pending = false;
+        uint32_t st[2];
+        d3_states(d, in, st);
+        uint32_t na = a->n_actions[0];
+        const int16_t *rows[2] = {qtable_row(&a->store[0], st[0]), qtable_row(&a->store[1], st[1])};
+        int16_t q_all[QTABLE_MAX_ACTIONS];
+        uint8_t k_of[QTABLE_MAX_ACTIONS];
+        uint32_t act = 0, src = 0;
+        if (rows[0] == NULL || rows[1] == NULL || d3_merge(rows, 2, na, &act, &src, q_all, k_of) < 0) {
+            act = 0;
+            src = 0;
+        } else {
+            uint32_t pick = act;
+            if (policy_step(&a->policy, q_all, na, &pick) == MFLC_OK && pick < na) {
+                act = pick;
+            }
+            src = k_of[act];
+        }
+        d3_experience(a, in, st, (uint16_t)act, 0);
+        q16_t rot = 0, tr = 0;
+        if (disc_axis_value(&d->axes[2], act / d->n_travel, &rot) < 0 ||
+            disc_axis_value(&d->axes[3], act % d->n_travel, &tr) < 0) {
+            rot = tr = 0;
+        }
+        d->rot = rot;
+        d->travel = tr;
+        d->have_prev = true;
+        d->prev_state[0] = st[0];
+        d->prev_state[1] = st[1];
+        d->prev_action = (uint16_t)act;
+        d->prev_source = (uint8_t)src;
+        d->prev_goal_mm = in->goal_dist;
+        d->prev_obst_mm = in->obst_dist;
+        d->collided = false;
+        a->decisions++;
+        flags |= 8u;
+    }
+    q16_t rot = d->rot, tr = d->travel;
+    if (!running || safe) {
+        rot = tr = 0;
+    }
+    if (safe) {
+        flags |= 1u;
+    }
+    a->section = safe ? 5u : (running ? 1u : 0u);
+
+    memset(&a->out, 0, sizeof a->out);
+    a->out.id = MFLC_MSG_ACT_ROBOT;
+    a->out.u.act_robot.tick = in->tick;
+    a->out.u.act_robot.rotation = app_to_raw16(rot, 10000);
+    a->out.u.act_robot.travel = app_to_raw16(tr, 1000);
+    a->out.u.act_robot.flags = flags;
+    app_send(a);
+}
+
+const app_design_t app_design_d3 = {
+    .sensor_msg = MFLC_MSG_HIL_ROBOT,
+    .configure = d3_configure,
+    .reset = d3_reset,
+    .end = d3_end,
+    .tick = d3_tick,
+};
