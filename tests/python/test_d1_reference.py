@@ -67,8 +67,8 @@ def test_reward_table_2_1_on_hand_made_intervals(cfg):
 def test_geometry_thresholds_and_constraints():
     c = load_d1(EXP / "d1_subject3_case3.toml")
     assert d1.swing_angle(math.pi) == 0.0 and d1.swing_angle(0.0) == math.pi
-    assert d1.in_capture_region(c, 0.2, -1.0) and not d1.in_capture_region(c, 0.2, -5.0)
-    assert d1.is_over_speed(c, 0.1, 6.0) and not d1.is_over_speed(c, 1.0, 6.0)
+    assert d1.in_capture_region(c, 0.2, -1.0) and not d1.in_capture_region(c, 0.2, -7.0)
+    assert d1.is_over_speed(c, 0.1, 7.0) and not d1.is_over_speed(c, 1.0, 7.0)
     assert d1.constraint_hit(c, 0.85, math.pi) == "cart"
     # tip at x = 0 + 0.4 sin(0.4) = 0.156, height 0.4 cos(0.4) = 0.368: inside the top-middle box
     assert d1.constraint_hit(c, 0.0, 0.4) == "tip"
