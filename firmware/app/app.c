@@ -341,14 +341,9 @@ void app_init(app_t *a)
     (void)configure(a);
 }
 
-/* Everything that happens at a tick boundary and after a tick: queued updates, swaps, events, telemetry. */
+/* Everything that happens after a tick: failsafe events and telemetry. */
 static void after_tick(app_t *a)
 {
-    for (unsigned t = 0; t < a->n_tables; t++) {
-        if (qtable_tick_boundary(&a->store[t])) {
-            send_text(a, MFLC_SEVERITY_INFO, APP_EVT_TABLE_SWAPPED, "table swapped at tick boundary");
-        }
-    }
     uint8_t ev = failsafe_take_events(&a->fs);
     if (ev & FAILSAFE_EVT_ENTERED) {
         a->failsafes++;
@@ -381,8 +376,20 @@ static void after_tick(app_t *a)
     }
 }
 
+/* The tick boundary: single-entry updates and a completed table that arrived since the previous tick take
+ * effect now, before this tick's control (in lockstep: everything the host sent before the sensor frame). */
+static void tick_boundary(app_t *a)
+{
+    for (unsigned t = 0; t < a->n_tables; t++) {
+        if (qtable_tick_boundary(&a->store[t])) {
+            send_text(a, MFLC_SEVERITY_INFO, APP_EVT_TABLE_SWAPPED, "table swapped at tick boundary");
+        }
+    }
+}
+
 static void run_tick(app_t *a)
 {
+    tick_boundary(a);
     a->tick++;
     failsafe_tick(&a->fs);
     bool running = a->configured && (a->mode == MFLC_MODE_LOCKSTEP || a->mode == MFLC_MODE_FREE_RUN);

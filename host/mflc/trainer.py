@@ -208,7 +208,6 @@ class D1Trainer:
 
     def run(self) -> Progress:
         """Runs (or resumes) the experiment's schedule; returns the progress with every trial."""
-        cfg = self.cfg
         old = signal.signal(signal.SIGINT, self.request_stop) if _main_thread() else None
         try:
             self._run()
@@ -218,7 +217,17 @@ class D1Trainer:
             if old is not None:
                 signal.signal(signal.SIGINT, old)
             self.save()
+        self.finalise()
         return self.prog
+
+    def finalise(self) -> None:
+        """Ends the run with a verified full transfer of the learned table, swapped in by one idle tick, so the
+        firmware keeps exactly the host's knowledge (quantised) whatever single-entry updates were in flight."""
+        self.fw.flush()
+        self.fw.set_mode(M.Mode.IDLE)
+        self.push_knowledge()
+        self.fw.step_cart(self.tick, 0.0, 0.0, math.pi, 0.0)
+        self.tick += 1
 
     def _n_trials_total(self) -> int | None:
         cfg = self.cfg
@@ -285,6 +294,8 @@ class D1Trainer:
                     return
                 if self.checkpoint is not None and k % self.checkpoint_every == 0:
                     self.save()
+                    # checkpoints are also full verified transfers (it swaps in at the next tick boundary)
+                    self.push_knowledge()
             violations = 0
             trace = []
             prev_swing = 0.0

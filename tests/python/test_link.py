@@ -1,0 +1,129 @@
+"""The host link: one API over every transport, and clear errors for a missing device, a silent peer and a peer
+on another protocol version."""
+
+from __future__ import annotations
+
+import socket
+import threading
+
+import pytest
+
+from mflc.errors import LinkError, LinkTimeoutError, VersionMismatchError
+from mflc.link.client import FirmwareClient, FirmwareRefused, open_firmware
+from mflc.link.transport import open_transport
+from mflc.protocol import messages as M
+from mflc.protocol.framing import Deframer, encode_frame
+
+from conftest import build_dir, need
+
+
+def test_missing_device_is_a_clear_error() -> None:
+    with pytest.raises(LinkError, match="no such device"):
+        open_transport("/dev/ttyNOPE0")
+    with pytest.raises(LinkError, match="unknown connection string"):
+        open_transport("carrier-pigeon")
+
+
+def _server(handler) -> tuple[int, threading.Thread]:  # noqa: ANN001
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    port = srv.getsockname()[1]
+
+    def run() -> None:
+        conn, _ = srv.accept()
+        try:
+            handler(conn)
+        finally:
+            conn.close()
+            srv.close()
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return port, th
+
+
+def test_silent_peer_times_out_with_a_clear_error() -> None:
+    port, th = _server(lambda conn: conn.recv(1000) and __import__("time").sleep(1.5))
+    fw = FirmwareClient.open(f"socket://127.0.0.1:{port}")
+    with pytest.raises(LinkTimeoutError, match="silent peer"):
+        fw.hello(timeout=0.8)
+    fw.close()
+
+
+def test_peer_on_another_protocol_version_is_refused_by_name() -> None:
+    """A fake firmware of protocol v2 with another schema: the host names both versions."""
+
+    def peer(conn: socket.socket) -> None:
+        d = Deframer()
+        while True:
+            data = conn.recv(1000)
+            if not data:
+                return
+            for m in d.feed(data):
+                if isinstance(m, M.HelloMsg):
+                    conn.sendall(encode_frame(M.ErrorMsg(msg_id=M.HelloMsg.ID, code=M.Error.VERSION, detail=0xDEADBEEF)))
+                    conn.sendall(encode_frame(M.HelloAckMsg(protocol_version=2, schema_hash=0xDEADBEEF, nonce=m.nonce,
+                                                            build_id=1, board=1, design=1, max_tables=3,
+                                                            table_capacity=1, max_payload=520)))
+                    return
+
+    port, th = _server(peer)
+    fw = FirmwareClient.open(f"socket://127.0.0.1:{port}")
+    with pytest.raises(VersionMismatchError) as e:
+        fw.hello(timeout=3)
+    assert "v1" in str(e.value) and "v2" in str(e.value) and "0xDEADBEEF" in str(e.value)
+    fw.close()
+
+
+def test_firmware_refuses_a_host_of_another_schema() -> None:
+    need(build_dir("native") / "mflc_fw", "native firmware")
+    fw = FirmwareClient.open(f"native:{build_dir('native') / 'mflc_fw'}")
+    try:
+        fw.send(M.HelloMsg(protocol_version=M.PROTOCOL_VERSION, schema_hash=M.SCHEMA_HASH ^ 1, nonce=7))
+        ack = None
+        got_error = False
+        import time
+
+        deadline = time.monotonic() + 3
+        while time.monotonic() < deadline and ack is None:
+            fw._pump(0.1)
+            for m in fw.drain((M.ErrorMsg, M.HelloAckMsg)):
+                if isinstance(m, M.ErrorMsg):
+                    got_error = m.code == M.Error.VERSION
+                else:
+                    ack = m
+        assert got_error and ack is not None and ack.schema_hash == M.SCHEMA_HASH
+        # unpaired: any other message is refused with VERSION
+        fw.send(M.ParamGetMsg(param_id=M.PARAMS["design"].id))
+        fw._pump(1.0)
+        errs = fw.drain(M.ErrorMsg)
+        assert errs and errs[0].code == M.Error.VERSION and errs[0].msg_id == M.ParamGetMsg.ID
+    finally:
+        fw.close()
+
+
+@pytest.mark.parametrize("link", ["pipe", "pty", "tcp"])
+def test_same_api_over_pipe_pty_and_tcp(link: str) -> None:
+    from hil_sim.firmware_proc import NativeFirmware
+
+    binary = need(build_dir("native") / "mflc_fw", "native firmware")
+    if link == "pipe":
+        fw = open_firmware(f"native:{binary}")
+        proc = None
+    else:
+        proc = NativeFirmware(binary=binary, link=link, connect=False)
+        fw = open_firmware(proc.url)
+    try:
+        assert fw.info is not None and fw.info.board == "POSIX"
+        assert fw.get_param("d1_x_step") == pytest.approx(0.2, abs=1e-4)
+        # out of range: refused by the firmware with the right code (the host's own check bypassed)
+        fw.send(M.ParamSetMsg(param_id=M.PARAMS["failsafe_ticks"].id, value=0))
+        with pytest.raises(FirmwareRefused) as e:
+            fw.wait_for(M.ParamValueMsg, what="PARAM_SET")
+        assert e.value.code == "RANGE"
+        assert fw.get_param("failsafe_ticks") == 50
+    finally:
+        fw.close()
+        if proc is not None:
+            proc.close()
