@@ -30,6 +30,13 @@ from mflc.link.client import FirmwareRefused, open_firmware
 from mflc.protocol import messages as M
 
 NOISE_STD = np.array([2e-3, 2e-2, 2e-3, 2e-2])
+REPLY_TIMEOUT_S = 10.0  # per reply: generous, so a loaded 2-core machine slows the tests but does not fail them
+
+
+def _open(conn: str):
+    fw = open_firmware(conn)
+    fw.timeout = REPLY_TIMEOUT_S
+    return fw
 EVT_FAILSAFE_ENTERED, EVT_FAILSAFE_RELEASED = 2, 3
 
 
@@ -50,21 +57,21 @@ def _qemu() -> str:
 @pytest.fixture(params=["native", pytest.param("qemu", marks=pytest.mark.qemu)])
 def firmware(request):
     conn = _native() if request.param == "native" else _qemu()
-    fw = open_firmware(conn)
+    fw = _open(conn)
     yield fw
     fw.close()
 
 
 @pytest.fixture
 def native_fw():
-    fw = open_firmware(_native())
+    fw = _open(_native())
     yield fw
     fw.close()
 
 
 def _cart_run(conn: str, n: int, noise_seed: int | None, fw_seed: int = 7, start_tick: int = 0):
     """A fresh firmware, roulette with fw_seed, noisy sensors: per tick (true obs before, measured, act, exps)."""
-    fw = open_firmware(conn)
+    fw = _open(conn)
     try:
         fw.set_mode(M.Mode.LOCKSTEP, M.Policy.ROULETTE, seed=fw_seed)
         sensors = None if noise_seed is None else SensorModel(4, noise_std=NOISE_STD, seed=noise_seed)
@@ -331,7 +338,7 @@ def test_drone_lockstep_with_the_firmware_is_deterministic(native_fw):
     conn = "native"
 
     def run():
-        fw = open_firmware(conn)
+        fw = _open(conn)
         v = _builtin_vehicle()
         try:
             fw.set_param("design", float(M.Design.D2_DRONE))
@@ -393,3 +400,12 @@ def test_drone_realtime_against_a_sitl_over_udp(native_fw):
             b.close()
         v.close()
 
+
+
+def test_cli_cart_realtime(capsys):
+    from hil_sim.__main__ import main
+
+    _native()
+    assert main(["cart", "--firmware", "native", "--seconds", "0.5", "--realtime", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["mode"] == "realtime" and out["link"]["sent"] == 50 and out["link"]["received"] > 0
