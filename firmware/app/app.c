@@ -762,7 +762,10 @@ void app_run(void)
         size_t n = port_link_read(buf, sizeof buf);
         if (n) {
             app_feed(&app, buf, n);
-            continue;
+            if (n == sizeof buf) {
+                continue; /* more may be waiting */
+            }
+            /* else no second read that finds nothing: port_idle() returns at once if a byte came meanwhile */
         }
         if (port_tick_due()) {
             app_timer_tick(&app);
