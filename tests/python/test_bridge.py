@@ -409,3 +409,13 @@ def test_cli_cart_realtime(capsys):
     assert main(["cart", "--firmware", "native", "--seconds", "0.5", "--realtime", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["mode"] == "realtime" and out["link"]["sent"] == 50 and out["link"]["received"] > 0
+
+
+def test_cli_drone_lockstep(capsys, native_fw):
+    from hil_sim.__main__ import main
+
+    _design_or_skip(native_fw, "D2_DRONE")
+    assert main(["drone", "--seconds", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["mode"] == "lockstep" and out["link"]["ticks"] == 100 and out["vehicle_mode"] == "OFFBOARD"
+    assert out["decisions"] >= 1
