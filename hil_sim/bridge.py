@@ -37,11 +37,11 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from mflc.errors import ConfigError, LinkTimeoutError, ProtocolError
+from mflc.errors import ConfigError, LinkTimeoutError
 from mflc.link.client import FirmwareClient
 from mflc.protocol import messages as M
 
@@ -63,18 +63,15 @@ __all__ = [
 TICK_S = 0.01  # the firmware's control period (100 Hz)
 
 
-@dataclass
-class StepResult:
-    """One lockstep tick: ``obs`` after the plant step, the actuator frame, the experience records and
-    ``info`` (tick, what was measured and applied, plant info, TEXT events)."""
+class StepResult(NamedTuple):
+    """One lockstep tick, a 4-tuple ``(obs, act, experiences, info)``: ``obs`` after the plant step, the
+    actuator frame, the experience records and ``info`` (tick, what was measured and applied, plant info,
+    TEXT events)."""
 
     obs: Any
-    act: M.Message
+    act: Any  # the design's actuator message (M.ActCartMsg, M.ActRobotMsg, M.ActDroneMsg)
     experiences: list[M.ExperienceMsg]
     info: dict[str, Any]
-
-    def __iter__(self):  # (obs, act_msg, experiences, info) = bridge.step()
-        return iter((self.obs, self.act, self.experiences, self.info))
 
 
 @dataclass
