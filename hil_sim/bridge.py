@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -133,7 +134,7 @@ class _Bridge:
         self.ticks_run = 0
         self.heartbeats_sent = 0
         self._since_hb: int | None = None  # ticks since the last heartbeat (None: none sent yet)
-        self._texts: list[M.TextMsg] = []
+        self._texts: deque[M.TextMsg] = deque(maxlen=1000)  # bounded: a bridge no longer stepped keeps the hook
         prev = fw.on_text
 
         def on_text(m: M.TextMsg) -> None:
@@ -158,7 +159,8 @@ class _Bridge:
         return False
 
     def _take_texts(self) -> list[M.TextMsg]:
-        t, self._texts = self._texts, []
+        t = list(self._texts)
+        self._texts.clear()
         return t
 
     def _sync(self) -> None:
