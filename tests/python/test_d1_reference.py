@@ -118,11 +118,8 @@ def test_short_learning_run_improves_p8m8():
     """P8M8, constructed knowledge: roulette for 120 trials, then greedy; the greedy phase must beat the start."""
     research = _research()
     cfg = dataclasses.replace(load_d1(EXP / "d1_subject2_p8m8.toml"), total_time_s=2200.0, learning_time_s=1500.0)
-    try:
-        plant = research.make_plant(cfg, "hil")  # the project's plant
-    except ImportError:
-        plant = research.make_plant(cfg, "fast")
-    res = d1.run_experiment(cfg, plant)
+    # the stand-in plant (same equations as hil_sim's, checked below) keeps this test at a few seconds
+    res = d1.run_experiment(cfg, research.make_plant(cfg, "fast"))
     first = res.rate(cfg.learning_policy, first=50)
     greedy = res.rate(cfg.eval_policy)
     assert res.count(cfg.eval_policy) >= 30

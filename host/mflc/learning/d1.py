@@ -87,6 +87,8 @@ class D1Config:
     init_attenuation_v: float
     init_transport_speed_m_s: float
     init_release_x_m: float
+    init_park_swing_rad: float  #: park at init_release_x_m while swing_amplitude() is above this
+    pendulum_w0_rad_s: float  #: small-swing natural frequency of the hanging pendulum (for swing_amplitude)
     init_done_x_m: float
     init_done_xdot_m_s: float
     init_done_swing_rad: float
@@ -291,14 +293,27 @@ def stabiliser(cfg: D1Config, x_ref: float, x: float, xdot: float, theta: float,
     return _sat(v, cfg.v_limit_v)
 
 
+def swing_amplitude(cfg: D1Config, theta: float, omega: float) -> float:
+    """Swing amplitude [rad from hanging] the pendulum would reach with its energy: cos A = cos(phi) - omega^2/(2 w0^2).
+
+    phi = swing_angle(theta); w0 = pendulum_w0_rad_s = sqrt(m g L / (I + m L^2)) (5.97 rad/s for Table 2.3).
+    Returns pi when the energy is enough to go over the top.
+    """
+    c = math.cos(swing_angle(theta)) - omega * omega / (2.0 * cfg.pendulum_w0_rad_s ** 2)
+    return math.pi if c <= -1.0 else math.acos(c)
+
+
 def init_control(cfg: D1Config, x0: float, x: float, xdot: float, theta: float, omega: float) -> float:
-    """d1_init_control: V = Kp_i (x0 - x) - Kd_i xdot + k_att omega cos(theta), saturated (initialisation section).
+    """d1_init_control: V = Kp_i (x_goal - x) - Kd_i xdot + k_att_w omega cos(theta) + k_att sin(theta), saturated.
+
+    x_goal = init_release_x_m (the parking place) while the swing amplitude exceeds init_park_swing_rad, else x0.
 
     The last term commands a cart acceleration xddot ~ k_att omega cos(theta), so the pendulum loses energy at
     dE/dt = -m L xddot cos(theta) omega ~ -k omega^2 cos^2(theta) <= 0: the swing is attenuated while the PD
     brings the cart back to x0.
     """
-    v = (cfg.init_kp_v_per_m * (x0 - x) - cfg.init_kd_v_s_per_m * xdot
+    x_goal = x0 if swing_amplitude(cfg, theta, omega) <= cfg.init_park_swing_rad else cfg.init_release_x_m
+    v = (cfg.init_kp_v_per_m * (x_goal - x) - cfg.init_kd_v_s_per_m * xdot
          + cfg.init_attenuation_v_s_per_rad * omega * math.cos(theta) + cfg.init_attenuation_v * math.sin(theta))
     return _sat(v, cfg.v_limit_v)
 

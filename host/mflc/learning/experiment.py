@@ -70,6 +70,8 @@ _SCHEMA: list[tuple[str, str, str, Callable[[Any], bool] | None, str]] = [
     ("control.init.attenuation_v", "init_attenuation_v", "num", None, ""),
     ("control.init.transport_speed_m_s", "init_transport_speed_m_s", "num", _pos, "must be > 0"),
     ("control.init.release_x_m", "init_release_x_m", "num", None, ""),
+    ("control.init.park_swing_rad", "init_park_swing_rad", "num", _nonneg, "must be >= 0"),
+    ("control.init.pendulum_w0_rad_s", "pendulum_w0_rad_s", "num", _pos, "must be > 0"),
     ("control.init.done_x_m", "init_done_x_m", "num", _pos, "must be > 0"),
     ("control.init.done_xdot_m_s", "init_done_xdot_m_s", "num", _pos, "must be > 0"),
     ("control.init.done_swing_rad", "init_done_swing_rad", "num", _pos, "must be > 0"),
