@@ -178,11 +178,12 @@ def design_value(design: str) -> int:
 
 
 def configure(fw: FirmwareClient, design: str, *, decisions_every: int = 3) -> None:
-    """Selects the design (refused -> FirmwareRefused), forces frequent decisions for D1, LOCKSTEP + GREEDY."""
+    """Selects the design (refused -> FirmwareRefused), LOCKSTEP + GREEDY; D1: the bench table and a knowledge
+    renewal at the latest every `decisions_every` ticks (earlier at a bottom crossing), no renewal limit."""
     if design_value(design) != M.PARAMS["design"].default:
         fw.set_param("design", design_value(design))
     if design == "D1_SWINGUP":
-        fw.set_params({"d1_renew": 2, "d1_max_ticks": decisions_every})
+        fw.set_params({"d1_renew_ticks": 1 | decisions_every << 16, "d1_renewal_limit": 0})
         fw.push_table(0, d1_table(), version=1, disc_hash=d1_disc_hash())
     fw.set_mode(M.Mode.LOCKSTEP, M.Policy.GREEDY, seed=1)
 

@@ -11,7 +11,7 @@ TELEMETRY. WFI sleep executes no instruction. The instructions of the SysTick in
 the run (SysTick_Handler, app_timer_tick) are subtracted; the main-loop pass each one causes stays in
 (about 60 instructions per interrupt, fewer than 5 per tick).
 
-Workload: the D1 table of tests/python/test_qemu_lockstep.py, d1_renew = 2, d1_max_ticks = 3 (a decision
+Workload: the D1 table of tests/python/test_qemu_lockstep.py, d1_renew_ticks = 1 | 3 << 16 (a decision
 with an EXPERIENCE record every 3rd tick: heavier than the seed's experiments), swing-section inputs.
 """
 

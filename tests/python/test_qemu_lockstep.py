@@ -24,7 +24,8 @@ from mflc.protocol import messages as M
 
 N_TICKS = 400
 HEARTBEAT_EVERY = 20
-MAX_TICKS = 3  # a decision every 3 ticks
+MAX_TICKS = 3  # a decision at the latest every 3 ticks (earlier at a bottom crossing)
+SWING = 1  # ACT_CART.section of the swing (firmware/core/control.h, enum d1_section)
 
 # ---------------------------------------------------------------------------------------- the contract
 
