@@ -7,6 +7,8 @@
  * Recognition from HIL_ROBOT (the host trainer mirrors it):
  *     dG = +goal_dist if goal_bearing >= 0 (goal on the left, counter-clockwise side), else -goal_dist;
  *     dO = +obst_dist if obst_bearing >= 0, else -obst_dist     (clearances beyond 2 m fall in the edge bins).
+ * With d3_state_dims = 2 the states are the seed's {dX, dY} instead: the goal (obstacle) offset in the robot
+ * frame, forward = dist * cos(bearing), left = dist * sin(bearing), each on the same axis, s = i_fwd * n + i_left.
  * A decision is taken on the first running tick after EPISODE start and on every tick whose HIL_ROBOT
  * flags bit0 (previous command done) is set: d3_merge (eq. 4.7-4.9) builds Q_All = min(Q1, Q2) and
  * K per action; the configured policy is applied to the Q_All row (greedy = d3_merge's argmax, ties to the
@@ -36,9 +38,11 @@ static int d3_configure(app_t *a)
         return MFLC_ERR_ARG;
     }
     d->n_travel = ntr;
+    size_t dims = (size_t)P(D3_STATE_DIMS);
     for (unsigned t = 0; t < 2u; t++) {
+        disc_axis_t sa[2] = {d->axes[t], d->axes[t]}; /* dims 2: (forward, left) on the same grid */
         uint32_t ns, h;
-        if ((rc = disc_axis_bins(&d->axes[t], &ns)) < 0 || (rc = disc_hash(&d->axes[t], 1, &d->axes[2], 2, &h)) < 0 ||
+        if ((rc = disc_state_count(sa, dims, &ns)) < 0 || (rc = disc_hash(sa, dims, &d->axes[2], 2, &h)) < 0 ||
             (rc = app_table_init(a, t, QTABLE_KIND_DENSE, ns, nrot * ntr, h)) < 0) {
             return rc;
         }
@@ -56,13 +60,25 @@ static void d3_reset(app_t *a)
     d->rot = d->travel = 0;
 }
 
-/* Agent states (table 0: dG, table 1: dO) of a HIL_ROBOT frame. */
-static void d3_states(const app_d3_t *d, const mflc_hil_robot_t *in, uint32_t st[2])
+/* Agent states (table 0: goal, table 1: obstacle) of a HIL_ROBOT frame (d3_state_dims: README). */
+static void d3_states(const app_t *a, const mflc_hil_robot_t *in, uint32_t st[2])
 {
-    q16_t g = app_from_raw(in->goal_dist, 1000), o = app_from_raw(in->obst_dist, 1000);
-    q16_t v[2] = {in->goal_bearing >= 0 ? g : q16_neg(g), in->obst_bearing >= 0 ? o : q16_neg(o)};
+    const app_d3_t *d = &a->u.d3;
+    q16_t dist[2] = {app_from_raw(in->goal_dist, 1000), app_from_raw(in->obst_dist, 1000)};
+    q16_t bear[2] = {app_from_raw(in->goal_bearing, 10000), app_from_raw(in->obst_bearing, 10000)};
+    bool two = P(D3_STATE_DIMS) == 2;
     for (unsigned t = 0; t < 2u; t++) {
-        if (disc_axis_index(&d->axes[t], v[t], &st[t]) < 0) {
+        int rc;
+        if (two) {
+            /* robot frame: forward = d cos(bearing), left = d sin(bearing) (bearing counter-clockwise) */
+            disc_axis_t sa[2] = {d->axes[t], d->axes[t]};
+            q16_t v[2] = {q16_mul(dist[t], q16_cos(bear[t])), q16_mul(dist[t], q16_sin(bear[t]))};
+            rc = disc_state_index(sa, 2, v, &st[t]);
+        } else {
+            bool left = t == 0 ? in->goal_bearing >= 0 : in->obst_bearing >= 0;
+            rc = disc_axis_index(&d->axes[t], left ? dist[t] : q16_neg(dist[t]), &st[t]);
+        }
+        if (rc < 0) {
             st[t] = 0;
         }
     }
@@ -102,7 +118,7 @@ static void d3_end(app_t *a, uint8_t why)
     app_d3_t *d = &a->u.d3;
     const mflc_hil_robot_t *in = &a->sensor.u.hil_robot;
     uint32_t st[2];
-    d3_states(d, in, st);
+    d3_states(a, in, st);
     d3_experience(a, in, st, 0xFFFFu, (uint8_t)(APP_EV_END | why));
     d->have_prev = false;
     d->pending = false;
@@ -122,7 +138,7 @@ static void d3_tick(app_t *a, bool running)
     if (running && !safe && !d->stopped && (d->pending || (in->flags & 1u)) && a->n_tables >= 2u) {
         d->pending = false;
         uint32_t st[2];
-        d3_states(d, in, st);
+        d3_states(a, in, st);
         uint32_t na = a->n_actions[0];
         const int16_t *rows[2] = {qtable_row(&a->store[0], st[0]), qtable_row(&a->store[1], st[1])};
         int16_t q_all[QTABLE_MAX_ACTIONS];

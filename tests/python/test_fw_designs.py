@@ -381,3 +381,49 @@ def test_stm32_image_fits_sram():
     assert sections.get(".stack", (0, 0))[0] >= 8 * 1024, "the stack reservation is in the image"
     # 3 tables x 2 slots of 16 KB are in .bss
     assert sections[".bss"][0] >= 3 * 2 * 16384
+
+
+def _clear_of_boundaries(v: float, ax: Axis, margin: float = 0.01) -> bool:
+    rel = (v - ax.mn / 65536) / (ax.st / 65536)
+    return abs(rel - np.floor(rel) - 0.5) > margin
+
+
+def test_d3_seed_xy_states(fw):
+    """d3_state_dims = 2: the agents' states are the seed's {dX, dY} (forward, left) in the robot frame."""
+    import math
+
+    fw.set_param("design", 4)
+    fw.set_param("d3_state_dims", 2)
+    rng = np.random.default_rng(11)
+    q1 = rng.integers(0, 4097, size=(121, 15)).astype(np.int16)
+    q2 = rng.integers(0, 4097, size=(81, 15)).astype(np.int16)
+    for tid, (t, ax) in enumerate(((q1, D3_G), (q2, D3_O))):
+        st = fw.push_table(tid, t, version=1, disc_hash=disc_hash([ax, ax], [D3_ROT, D3_TR]))
+        assert st.state == M.TableState.READY
+    tick = 0
+    step(fw, robot(tick, 5, 0.3, 1, -0.5, flags=0), M.ActRobotMsg)
+    fw.set_mode(M.Mode.LOCKSTEP, M.Policy.GREEDY)
+    fw.episode(1, target=(3.0, 2.0))
+    checked = 0
+    prev = None
+    for gd, gb, od, ob in rng.uniform((0.2, -3.1, 0.1, -3.1), (9.5, 3.1, 2.4, 3.1), size=(40, 4)):
+        gd, gb, od, ob = round(gd, 3), round(gb, 4), round(od, 3), round(ob, 4)
+        g = (gd * math.cos(gb), gd * math.sin(gb))
+        o = (od * math.cos(ob), od * math.sin(ob))
+        if not all(_clear_of_boundaries(v, D3_G) for v in g) or not all(_clear_of_boundaries(v, D3_O) for v in o):
+            continue
+        sg = D3_G.index(g[0]) * 11 + D3_G.index(g[1])
+        so = D3_O.index(o[0]) * 9 + D3_O.index(o[1])
+        tick += 1
+        act, exps = step(fw, robot(tick, gd, gb, od, ob), M.ActRobotMsg)
+        a = int(np.argmax(np.minimum(q1[sg], q2[so])))
+        k = 1 if q2[so, a] < q1[sg, a] else 0
+        assert act.flags & 8
+        assert act.rotation == round(D3_ROT.value(a // 3) * 1e4) and act.travel == round(D3_TR.value(a % 3) * 1e3)
+        if prev is not None:
+            e = exps[0]
+            assert (e.table_id, e.state, e.action) == (prev[1], prev[2][prev[1]], prev[0])
+            assert e.next_state == (sg, so)[prev[1]] and e.next_action == a
+        prev = (a, k, (sg, so))
+        checked += 1
+    assert checked >= 20

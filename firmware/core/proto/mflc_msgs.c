@@ -125,6 +125,7 @@ const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT] = {
     {120u, MFLC_PARAM_Q16, 1u, 0, 655360, 32768, "d3_tr_max"},
     {121u, MFLC_PARAM_Q16, 1u, 66, 655360, 13107, "d3_tr_step"},
     {122u, MFLC_PARAM_Q16, 0u, 0, 655360, 19661, "d3_goal_radius"},
+    {123u, MFLC_PARAM_U32, 1u, 1, 2, 1, "d3_state_dims"},
 };
 
 const mflc_msg_info_t *mflc_msg_info(uint8_t id)

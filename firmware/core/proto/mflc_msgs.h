@@ -17,7 +17,7 @@ extern "C" {
 #endif
 
 #define MFLC_PROTOCOL_VERSION 1u
-#define MFLC_SCHEMA_HASH 0x4A5A2C53u
+#define MFLC_SCHEMA_HASH 0x06D74E7Du
 #define MFLC_MAX_PAYLOAD 520u
 #define MFLC_TABLE_CHUNK_SIZE 512u
 #define MFLC_MSG_COUNT 25u
@@ -468,7 +468,8 @@ enum mflc_param_type { MFLC_PARAM_I32 = 0, MFLC_PARAM_Q16 = 1, MFLC_PARAM_U32 = 
 #define MFLC_PARAM_D3_TR_MAX 120u /* D3 action axis travel: last grid point [m] */
 #define MFLC_PARAM_D3_TR_STEP 121u /* D3 action axis travel: grid step [m] */
 #define MFLC_PARAM_D3_GOAL_RADIUS 122u /* D3: EXPERIENCE success bit when goal_dist <= goal_radius [m] */
-#define MFLC_PARAM_COUNT 92u
+#define MFLC_PARAM_D3_STATE_DIMS 123u /* D3 agent states: 1 signed distances dG, dO (11 / 9 states); 2 the seed's {dX, dY} in the robot frame (forward, left: 121 / 81 states) */
+#define MFLC_PARAM_COUNT 93u
 
 typedef struct {
     uint16_t id;

@@ -13,7 +13,7 @@ from typing import ClassVar
 from mflc.errors import DecodeError, EncodeError
 
 PROTOCOL_VERSION = 1
-SCHEMA_HASH = 0x4A5A2C53
+SCHEMA_HASH = 0x06D74E7D
 MAX_PAYLOAD = 520
 TABLE_CHUNK_SIZE = 512
 
@@ -1113,6 +1113,7 @@ PARAMS: dict[str, ParamInfo] = {
     "d3_tr_max": ParamInfo(120, "d3_tr_max", "q16", 0, 655360, 32768, True, 'D3 action axis travel: last grid point [m]'),
     "d3_tr_step": ParamInfo(121, "d3_tr_step", "q16", 66, 655360, 13107, True, 'D3 action axis travel: grid step [m]'),
     "d3_goal_radius": ParamInfo(122, "d3_goal_radius", "q16", 0, 655360, 19661, False, 'D3: EXPERIENCE success bit when goal_dist <= goal_radius [m]'),
+    "d3_state_dims": ParamInfo(123, "d3_state_dims", "u32", 1, 2, 1, True, "D3 agent states: 1 signed distances dG, dO (11 / 9 states); 2 the seed's {dX, dY} in the robot frame (forward, left: 121 / 81 states)"),
 }
 PARAMS_BY_ID: dict[int, ParamInfo] = {p.id: p for p in PARAMS.values()}
 
