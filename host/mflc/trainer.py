@@ -83,6 +83,7 @@ class Progress:
     updates: int = 0
     table_version: int = 1
     operator_resets: int = 0
+    watchdog_ends: int = 0
     trials: list[dict[str, Any]] = field(default_factory=list)
 
 
@@ -174,7 +175,7 @@ class D1Trainer:
 
     def _set_policy(self, policy: str, k: int) -> None:
         pol = {"greedy": M.Policy.GREEDY, "roulette": M.Policy.ROULETTE, "epsilon": M.Policy.EPSILON_GREEDY}[policy]
-        self.fw.set_mode(M.Mode.LOCKSTEP, pol, epsilon=self.cfg.epsilon, seed=trial_seed(self.seed, k))
+        self.fw.set_mode(M.Mode.LOCKSTEP, pol, epsilon=self.cfg.epsilon, seed=trial_seed(self.seed, k), wait=False)
 
     def _reset_plant(self) -> tuple[float, float, float, float]:
         o, _ = self.plant.reset(seed=self.seed + self.prog.trial, options={"state": list(self.cfg.initial_state)})
@@ -249,7 +250,13 @@ class D1Trainer:
         prev_swing = 0.0
         t_start = self.prog.sim_time_s
         violations = 0
+        in_violation = False
+        prev_section = -1
+        trial_no = -1
         trace: list[tuple[float, float, float]] = []
+        # host-side watchdog: a trial that reports no end within its limits plus margin is ended by EPISODE end
+        watchdog = int((cfg.episode_time_limit_s + cfg.success_hold_s + cfg.init_time_limit_s + 5.0) / dt)
+        since_end = 0
         while True:
             if self._stop:
                 raise Stop()
@@ -266,22 +273,37 @@ class D1Trainer:
             self.prog.ticks += 1
             if policy == cfg.eval_policy:
                 trace.append((self.prog.sim_time_s - t_start, x, th))
-            if info.get("constraint") and act.section in (0, 1):
+            # constraint encounters of the learned control: swing (1) and inverted (2) sections
+            if info.get("constraint") and act.section in (1, 2) and not in_violation:
                 violations += 1
+            in_violation = bool(info.get("constraint"))
+            if act.section == 1 and prev_section != 1:
+                t_start = self.prog.sim_time_s - dt  # the swing starts (after waiting / initialisation)
+                trace = []
+            prev_section = act.section
             learn = self._learns(k)
             ended: M.ExperienceMsg | None = None
             for e in exps:
+                if len(e.raw) > 10 and e.raw[9] != trial_no:
+                    trial_no = e.raw[9]
+                    prev_swing = e.raw[10] * 1e-4  # the trial's initial "previous swing" (design_d1.c)
                 prev_swing = self._update(e, prev_swing, learn)
                 if e.next_action == 0xFFFF:
                     ended = e
             reset_needed = bool(act.flags & FLAG_OPERATOR_RESET) or term
+            since_end += 1
             if ended is None and not reset_needed:
+                if since_end > watchdog:
+                    self.prog.watchdog_ends += 1
+                    self.fw.episode(2, k, wait=False)  # answered by the trial's terminal record (reason time)
+                    since_end = 0
                 continue
+            since_end = 0
             if ended is not None:
                 reason = REASONS.get(ended.raw[7], "?")
                 tr = Trial(k, policy, bool(ended.events & EV_SUCCESS), reason, t_start,
                            self.prog.sim_time_s - t_start, int(ended.raw[6]),
-                           violations + (1 if ended.events & (EV_CART | EV_TIP) else 0),
+                           max(violations, 1 if ended.events & (EV_CART | EV_TIP) else 0),
                            ended.raw[8] * 1e-4)
                 self.prog.trials.append(asdict(tr))
                 if tr.success and policy == cfg.eval_policy:
@@ -307,7 +329,7 @@ class D1Trainer:
                 x, xd, th, w = self._reset_plant()
                 policy = new_policy
                 self._set_policy(policy, k)
-                self.fw.episode(1, k)
+                self.fw.episode(1, k, wait=False)
             else:
                 policy = new_policy
                 self._set_policy(policy, k)
@@ -360,6 +382,7 @@ def summarise(cfg: D1Config, prog: Progress, wall_s: float, firmware: str) -> di
         "ticks": prog.ticks,
         "updates": prog.updates,
         "operator_resets": prog.operator_resets,
+        "watchdog_ends": prog.watchdog_ends,
         "wall_time_s": wall_s,
         "sim_seconds_per_wall_second": prog.sim_time_s / wall_s if wall_s > 0 else None,
     }

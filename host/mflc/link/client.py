@@ -65,6 +65,8 @@ class FirmwareClient:
         self.on_telemetry: Callable[[M.TelemetryMsg], None] | None = None
         self.texts: deque[M.TextMsg] = deque(maxlen=1000)
         self.last_telemetry: M.TelemetryMsg | None = None
+        self.last_heartbeat: M.HeartbeatMsg | None = None
+        self.heartbeats = 0
         self.info: FirmwareInfo | None = None
         self._out = bytearray()
         if not transport.is_message_based:
@@ -119,6 +121,10 @@ class FirmwareClient:
                 if self.on_telemetry:
                     self.on_telemetry(m)
             else:
+                if isinstance(m, M.HeartbeatMsg):
+                    # counted too: the reply to MODE/EPISODE is "a heartbeat after the request"
+                    self.last_heartbeat = m
+                    self.heartbeats += 1
                 self._queue.append(m)
         return True
 
@@ -126,7 +132,8 @@ class FirmwareClient:
                  what: str = "reply", keep: bool = True) -> M.Message:
         """The first queued/arriving message of one of `types`; ERROR raises FirmwareRefused.
 
-        Messages of other types stay queued (keep=True) for whoever asks for them later.
+        Messages of other types stay queued for whoever asks for them later (keep=False drops them: only for
+        the handshake, before anything else can be in flight).
         """
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         skipped: list[M.Message] = []
@@ -138,7 +145,7 @@ class FirmwareClient:
                         return m
                     if isinstance(m, M.ErrorMsg):
                         raise FirmwareRefused(m, what)
-                    if keep and not isinstance(m, (M.TextMsg, M.TelemetryMsg, M.HeartbeatMsg)):
+                    if keep:
                         skipped.append(m)
                 left = deadline - time.monotonic()
                 if left <= 0:
@@ -220,18 +227,43 @@ class FirmwareClient:
 
     # -------------------------------------------------------------------------------- modes
 
-    def set_mode(self, mode: M.Mode, policy: M.Policy = M.Policy.GREEDY, *, epsilon: float = 0.0, seed: int = 0) -> None:
+    def wait_heartbeat(self, after: int, what: str, timeout: float | None = None) -> M.HeartbeatMsg:
+        """Waits until more than `after` heartbeats arrived (the firmware answers MODE and EPISODE with one);
+        an ERROR on the way raises FirmwareRefused. Other messages stay queued."""
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while self.heartbeats <= after:
+            for m in list(self._queue):
+                if isinstance(m, M.ErrorMsg):
+                    self._queue.remove(m)
+                    raise FirmwareRefused(m, what)
+                if isinstance(m, M.HeartbeatMsg):
+                    self._queue.remove(m)
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise LinkTimeoutError(f"no reply to {what} from the firmware")
+            self._pump(min(left, 0.05))
+        self._queue = deque(m for m in self._queue if not isinstance(m, M.HeartbeatMsg))
+        assert self.last_heartbeat is not None
+        return self.last_heartbeat
+
+    def set_mode(self, mode: M.Mode, policy: M.Policy = M.Policy.GREEDY, *, epsilon: float = 0.0, seed: int = 0,
+                 wait: bool = True) -> None:
+        """MODE; with wait=False it is only queued (in lockstep it takes effect before the next sensor frame,
+        and a refusal surfaces as FirmwareRefused from the next step)."""
         eps = min(65535, max(0, int(round(epsilon * 65535))))
-        self.send(M.ModeMsg(mode=int(mode), policy=int(policy), epsilon=eps, seed=seed & 0xFFFFFFFF))
-        self.wait_for(M.HeartbeatMsg, what="MODE", keep=False)
+        n = self.heartbeats
+        self.send(M.ModeMsg(mode=int(mode), policy=int(policy), epsilon=eps, seed=seed & 0xFFFFFFFF), flush=wait)
+        if wait:
+            self.wait_heartbeat(n, "MODE")
 
     def episode(self, command: int, episode: int = 0, target: tuple[float, float] = (0.0, 0.0), *,
                 wait: bool = True) -> None:
         """EPISODE: 1 start, 2 end, 3 initialise (constraint the host detected)."""
         tgt = tuple(int(round(v * 1000)) for v in target)
+        n = self.heartbeats
         self.send(M.EpisodeMsg(command=command, episode=episode & 0xFFFFFFFF, target=tgt), flush=wait)
         if wait:
-            self.wait_for(M.HeartbeatMsg, what="EPISODE", keep=False)
+            self.wait_heartbeat(n, "EPISODE")
 
     def q_update(self, table_id: int, state: int, action: int, value: int, *, flush: bool = False) -> None:
         """Single-entry update, applied by the firmware at its next tick boundary."""
