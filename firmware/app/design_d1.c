@@ -86,8 +86,12 @@ static int d1_configure(app_t *a)
     unpack(P(D1_CAPTURE), &lo, &hi);
     k.capture_angle = app_from_raw(lo, 1000);
     k.capture_omega = app_from_raw(hi, 1000);
-    k.over_speed_angle = P(D1_OVER_SPEED_ANGLE);
-    k.fall_angle = P(D1_FALL_ANGLE);
+    unpack(P(D1_ANGLES), &lo, &hi);
+    k.over_speed_angle = app_from_raw(lo, 1000);
+    k.fall_angle = app_from_raw(hi, 1000);
+    unpack(P(D1_PARK), &lo, &hi);
+    k.park_swing = app_from_raw(lo, 1000);
+    k.w0 = app_from_raw(hi, 1000);
     k.transport_speed = P(D1_TRANSPORT_SPEED);
     k.release_x = P(D1_RELEASE_X);
     k.x0 = P(D1_X0);

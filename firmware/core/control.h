@@ -21,7 +21,8 @@
  * "check the observation after the step, then compute the next command"):
  *   trial start   (first tick after d1_start / d1_reset, or the tick the initialisation completes):
  *                 s = cluster(x, omega), a = select(s), x_T = x + dx[a], renewals = 1, interval cleared
- *                 (swing_max = swing_angle(theta), no over-speed); output swing_pd.
+ *                 (swing_max = swing_angle(theta), no over-speed); output swing_pd. dx[a] = dx_min +
+ *                 round(a (dx_max - dx_min) / (n - 1)) (the grid interpolated between the Q16.16 end points).
  *   SWING         each later tick, in this order: swing_max update; constraint (cart, tip) or out of the
  *                 learning range -> trial ends; capture region -> HOLD (the stabiliser runs this tick);
  *                 over-speed flag; renewal due (bottom crossing with >= renew_min_ticks since the last
@@ -110,6 +111,8 @@ typedef struct {
     q16_t init_kp, init_kd, init_att_w, init_att;            /* init_control [V/m], [V s/m], [V s/rad], [V] */
     q16_t capture_angle, capture_omega, over_speed_angle, fall_angle; /* [rad], [rad/s], [rad], [rad] */
     q16_t transport_speed, release_x, x0; /* [m/s], [m], [m] (x0: initialisation target) */
+    q16_t park_swing;                     /* init_control parks at release_x while the swing amplitude > this [rad] */
+    q16_t w0;                             /* hanging pendulum's small-swing frequency (swing amplitude) [rad/s], > 0 */
     q16_t done_x, done_xdot, done_swing, done_omega; /* init_done thresholds [m], [m/s], [rad], [rad/s] */
     uint32_t renew_min_ticks, renew_max_ticks;       /* renewal interval [ticks], max >= 1 */
     uint32_t hold_ticks;                             /* success hold [ticks] */
@@ -201,6 +204,11 @@ int d1_abort(d1_ctrl_t *c, const d1_sensors_t *s, uint8_t events, uint8_t reason
 q16_t d1_swing_pd(const d1_config_t *k, q16_t x_target, q16_t x, q16_t xdot);
 q16_t d1_stabiliser(const d1_config_t *k, q16_t x_ref, const d1_sensors_t *s);
 q16_t d1_init_control(const d1_config_t *k, const d1_sensors_t *s);
+/* d1.swing_amplitude(...) <= park_swing, without acos: amplitude A = acos(c), c = cos(pi - |theta|) -
+ * omega^2 / (2 w0^2) (A = pi when c <= -1), and acos is decreasing, so A <= park <=> c >= cos(park). c in
+ * Q16.16: cos to <= 1 LSB, omega^2 / (2 w0^2) from exact int64 squares (|omega| clamped to 128 rad/s, where
+ * c <= -1 anyway), rounded once. */
+bool d1_swing_within(const d1_config_t *k, q16_t theta, q16_t omega, q16_t amplitude);
 bool d1_init_done(const d1_config_t *k, const d1_sensors_t *s);
 bool d1_in_capture_region(const d1_config_t *k, q16_t theta, q16_t omega);
 bool d1_is_over_speed(const d1_config_t *k, q16_t theta, q16_t omega);

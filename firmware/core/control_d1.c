@@ -35,11 +35,25 @@ q16_t d1_stabiliser(const d1_config_t *k, q16_t x_ref, const d1_sensors_t *s)
                            prod(k->stab_k_x, q16_sub(s->x, x_ref)) + prod(k->stab_k_xdot, s->v));
 }
 
-/* d1.init_control: V = Kp_i (x0 - x) - Kd_i xdot + k_att_w omega cos(theta) + k_att sin(theta). */
+bool d1_swing_within(const d1_config_t *k, q16_t theta, q16_t omega, q16_t amplitude)
+{
+    const q16_t wmax = Q16_INT(128);
+    q16_t w = omega > wmax ? wmax : (omega < -wmax ? -wmax : omega);
+    int64_t den = 2 * (int64_t)k->w0 * (int64_t)k->w0; /* Q32.32 */
+    if (den <= 0) return true;
+    int64_t kin = q16_div_round64((int64_t)w * (int64_t)w * 65536, den); /* omega^2 / (2 w0^2), Q16.16 */
+    int64_t c = (int64_t)q16_cos(q16_sub(Q16_PI, q16_abs(theta))) - kin;
+    if (c <= -(int64_t)Q16_ONE) return amplitude >= Q16_PI;
+    return c >= (int64_t)q16_cos(amplitude);
+}
+
+/* d1.init_control: V = Kp_i (x_goal - x) - Kd_i xdot + k_att_w omega cos(theta) + k_att sin(theta), x_goal = x0
+ * when the swing amplitude <= park_swing, else release_x (the cart parks there while the swing is large). */
 q16_t d1_init_control(const d1_config_t *k, const d1_sensors_t *s)
 {
+    q16_t goal = d1_swing_within(k, s->theta, s->omega, k->park_swing) ? k->x0 : k->release_x;
     q16_t wc = q16_mul(s->omega, q16_cos(s->theta));
-    return d1_volts(k, prod(k->init_kp, q16_sub(k->x0, s->x)) - prod(k->init_kd, s->v) + prod(k->init_att_w, wc) +
+    return d1_volts(k, prod(k->init_kp, q16_sub(goal, s->x)) - prod(k->init_kd, s->v) + prod(k->init_att_w, wc) +
                            prod(k->init_att, q16_sin(s->theta)));
 }
 
@@ -116,7 +130,7 @@ int d1_init(d1_ctrl_t *c, const d1_config_t *cfg)
     }
     if (cfg->v_limit <= 0 || cfg->renew_max_ticks == 0u || cfg->trial_ticks == 0u || cfg->init_ticks == 0u ||
         cfg->mode > D1_MODE_EPISODES || cfg->n_boxes > D1_MAX_BOXES || cfg->learn_min > cfg->learn_max ||
-        cfg->transport_speed < 0 || na > 0xFFFEu || (uint64_t)nx * nw > 0xFFFFFFFFu) {
+        cfg->transport_speed < 0 || cfg->w0 <= 0 || na > 0xFFFEu || (uint64_t)nx * nw > 0xFFFFFFFFu) {
         return MFLC_ERR_ARG;
     }
     memset(c, 0, sizeof *c);
@@ -143,6 +157,18 @@ void d1_start(d1_ctrl_t *c)
 
 /* ------------------------------------------------------------------------------------------ trial */
 
+/* dx[a] = min + round(a (max - min) / (n - 1)), half away from zero: the grid points interpolated between the
+ * Q16.16 end points (within 1 LSB of the float grid min + a * step), instead of min + a * step_q16, which
+ * drifts by a * (step rounding) (2.7e-5 m = 2.2 mV of swing PD at a = 8 on the Table 2.4 axis). */
+static q16_t d1_dx(const d1_ctrl_t *c, uint32_t a)
+{
+    const disc_axis_t *ax = &c->cfg.dx_axis;
+    if (c->n_actions <= 1u) return ax->min;
+    int64_t span = ((int64_t)ax->max - ax->min) * (int64_t)a;
+    int64_t d = (int64_t)c->n_actions - 1;
+    return q16_sat32((int64_t)ax->min + q16_div_round64(span, d));
+}
+
 static void trial_start(d1_ctrl_t *c, const d1_sensors_t *s, d1_select_fn select, void *ctx, d1_tick_t *out)
 {
     c->trial++;
@@ -151,9 +177,7 @@ static void trial_start(d1_ctrl_t *c, const d1_sensors_t *s, d1_select_fn select
     uint32_t a = select != NULL ? select(ctx, c->state) : c->n_actions / 2u;
     if (a >= c->n_actions) a = c->n_actions / 2u;
     c->action = (uint16_t)a;
-    q16_t dx = 0;
-    if (disc_axis_value(&c->cfg.dx_axis, a, &dx) < 0) dx = 0;
-    c->x_target = q16_add(s->x, dx);
+    c->x_target = q16_add(s->x, d1_dx(c, a));
     c->renewals = 1u;
     c->since = 0u;
     c->trial_ticks = 0u;
@@ -262,9 +286,7 @@ static void swing_tick(d1_ctrl_t *c, const d1_sensors_t *s, d1_select_fn select,
         c->over_speed = false;
         c->state = s_next;
         c->action = (uint16_t)a;
-        q16_t dx = 0;
-        if (disc_axis_value(&k->dx_axis, a, &dx) < 0) dx = 0;
-        c->x_target = q16_add(s->x, dx);
+        c->x_target = q16_add(s->x, d1_dx(c, a));
         c->since = 0u;
         out->flags |= D1_TICK_DECISION;
     }

@@ -39,6 +39,8 @@ static d1_config_t d1_cfg(void)
     c.transport_speed = Q16_MILLI(200);
     c.release_x = 0;
     c.x0 = 0;
+    c.park_swing = Q16_MILLI(1400);
+    c.w0 = Q16_MILLI(5970);
     c.done_x = Q16_MILLI(20);
     c.done_xdot = Q16_MILLI(50);
     c.done_swing = Q16_MILLI(50);
@@ -76,6 +78,7 @@ static double urand(double lo, double hi)
 static void test_d1_laws(void)
 {
     d1_config_t k = d1_cfg();
+    k.release_x = Q16_MILLI(-250); /* the park goal differs from x0 */
     double worst = 0;
     for (int i = 0; i < 20000; i++) {
         d1_sensors_t s = {d2q(urand(-1, 1)), d2q(urand(-3, 3)), d2q(urand(-3.1415, 3.1415)), d2q(urand(-15, 15))};
@@ -85,7 +88,12 @@ static void test_d1_laws(void)
         double e1 = satd(q2d(k.swing_kp) * (q2d(xt) - x) - q2d(k.swing_kd) * v, lim);
         double e2 = satd(q2d(k.stab_k_theta) * th + q2d(k.stab_k_omega) * w + q2d(k.stab_k_x) * (x - q2d(xt)) +
                              q2d(k.stab_k_xdot) * v, lim);
-        double e3 = satd(q2d(k.init_kp) * (q2d(k.x0) - x) - q2d(k.init_kd) * v + q2d(k.init_att_w) * w * cos(th) +
+        double cc = cos(M_PI - fabs(th)) - w * w / (2 * q2d(k.w0) * q2d(k.w0));
+        double amp = cc <= -1 ? M_PI : acos(cc);
+        if (fabs(amp - q2d(k.park_swing)) < 1e-3) continue; /* at the park threshold either goal is right */
+        double goal = amp <= q2d(k.park_swing) ? q2d(k.x0) : q2d(k.release_x);
+        CHECK_EQ(d1_swing_within(&k, s.theta, s.omega, k.park_swing), amp <= q2d(k.park_swing));
+        double e3 = satd(q2d(k.init_kp) * (goal - x) - q2d(k.init_kd) * v + q2d(k.init_att_w) * w * cos(th) +
                              q2d(k.init_att) * sin(th), lim);
         double d1 = fabs(q2d(d1_swing_pd(&k, xt, s.x, s.v)) - e1);
         double d2 = fabs(q2d(d1_stabiliser(&k, xt, &s)) - e2);
@@ -183,7 +191,7 @@ static void test_d1_state_machine(void)
     CHECK_EQ(t.n_records, 0);
     CHECK_EQ(sc.last_state, 5u * 15u + 7u);
     CHECK_EQ(u, d1_swing_pd(&k, c.x_target, 0, 0));
-    CHECK_EQ(c.x_target, Q16_MILLI(200) + 2); /* dx = -0.2 + 8 * 0.05 on the Q16.16 grid (-13107 + 8 * 3277) */
+    CHECK_EQ(c.x_target, Q16_MILLI(200)); /* dx[8] = the axis maximum */
 
     /* a bottom crossing before renew_min_ticks does not renew; the max interval does (150 ticks) */
     s = hanging(0, Q16_MILLI(3100), Q16_INT(1));
@@ -207,7 +215,7 @@ static void test_d1_state_machine(void)
     CHECK_EQ(t.rec[0].renewals, 2);
     CHECK_EQ(t.rec[0].events, 0);
     CHECK_EQ(t.rec[0].swing_max, Q16_PI - Q16_MILLI(3100));
-    CHECK_EQ(t.rec[0].x_target, Q16_MILLI(200) + 2);
+    CHECK_EQ(t.rec[0].x_target, Q16_MILLI(200));
     CHECK_EQ(t.rec[0].trial, 1u);
     /* a crossing >= 20 ticks later renews; over speed is impossible here, so record it manually later */
     for (int i = 0; i < 19; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);

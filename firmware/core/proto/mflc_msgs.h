@@ -17,7 +17,7 @@ extern "C" {
 #endif
 
 #define MFLC_PROTOCOL_VERSION 1u
-#define MFLC_SCHEMA_HASH 0x06D74E7Du
+#define MFLC_SCHEMA_HASH 0x66FCEDB8u
 #define MFLC_MAX_PAYLOAD 520u
 #define MFLC_TABLE_CHUNK_SIZE 512u
 #define MFLC_MSG_COUNT 25u
@@ -407,8 +407,8 @@ enum mflc_param_type { MFLC_PARAM_I32 = 0, MFLC_PARAM_Q16 = 1, MFLC_PARAM_U32 = 
 #define MFLC_PARAM_D1_INIT_ATT_W 38u /* init_control: k_att_w [V s/rad] */
 #define MFLC_PARAM_D1_INIT_ATT 39u /* init_control: k_att [V] */
 #define MFLC_PARAM_D1_CAPTURE 40u /* capture region |theta| < lo and |omega| < hi, packed lo | hi << 16 (int16 each): lo [1e-3 rad], hi [1e-3 rad/s]; hi is also the over-speed threshold */
-#define MFLC_PARAM_D1_OVER_SPEED_ANGLE 41u /* over speed: |theta| < this with |omega| >= the capture speed [rad] */
-#define MFLC_PARAM_D1_FALL_ANGLE 42u /* hold lost (fell) when |theta| > this; initialisation: upright while |theta| < this [rad] */
+#define MFLC_PARAM_D1_ANGLES 41u /* over speed when |theta| < lo with |omega| >= the capture speed; the hold is lost (fell) and the initialisation's upright phase ends when |theta| > hi; packed lo | hi << 16 (int16 each) [1e-3 rad] */
+#define MFLC_PARAM_D1_PARK 42u /* initialisation: the cart parks at release_x while the swing amplitude acos(cos(pi - |theta|) - omega^2 / (2 w0^2)) > lo; packed lo [1e-3 rad] (>= 3142: never parks) | hi = w0 [1e-3 rad/s] << 16 */
 #define MFLC_PARAM_D1_TRANSPORT_SPEED 43u /* initialisation: speed of the stabiliser's reference carrying an upright pendulum to release_x [m/s] */
 #define MFLC_PARAM_D1_RELEASE_X 44u /* initialisation: where the upright pendulum is released [m] */
 #define MFLC_PARAM_D1_X0 45u /* initialisation target x0 (the initial state's cart position) [m] */

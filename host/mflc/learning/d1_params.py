@@ -9,7 +9,8 @@ Conversions (the firmware counts time in 100 Hz ticks):
 
 * times -> ticks: ``round(t / dt_s)`` (dt_s must be 0.01 s, the firmware's tick);
 * "packed" parameters carry two int16 values, ``raw = (lo & 0xFFFF) | (hi << 16)`` as a signed int32:
-  ``d1_capture`` (mrad, mrad/s), ``d1_done_cart`` (mm, mm/s), ``d1_done_pole`` (mrad, mrad/s),
+  ``d1_capture`` (mrad, mrad/s), ``d1_angles`` (over-speed, fall: mrad), ``d1_park`` (park swing amplitude
+  mrad, w0 mrad/s), ``d1_done_cart`` (mm, mm/s), ``d1_done_pole`` (mrad, mrad/s),
   ``d1_renew_ticks`` (ticks), ``d1_learn_range`` / ``d1_cart_range`` / ``d1_tip{1,2}_{x,y}`` (mm);
   a value that is not a whole number of those units raises ConfigError (the firmware could not mirror it);
 * an absent cart interval or tip box is ``lo >= hi`` (packed 0);
@@ -85,8 +86,12 @@ def firmware_params(cfg: D1Config) -> dict[str, float]:
     p["d1_init_att"] = cfg.init_attenuation_v
     p["d1_capture"] = pack_pair(_units("capture_angle_rad", cfg.capture_angle_rad, 1e-3),
                                 _units("capture_omega_rad_s", cfg.capture_omega_rad_s, 1e-3))
-    p["d1_over_speed_angle"] = cfg.over_speed_angle_rad
-    p["d1_fall_angle"] = cfg.fall_angle_rad
+    p["d1_angles"] = pack_pair(_units("over_speed_angle_rad", cfg.over_speed_angle_rad, 1e-3),
+                               _units("fall_angle_rad", cfg.fall_angle_rad, 1e-3))
+    park = getattr(cfg, "init_park_swing_rad", None)  # absent in older references: never park
+    w0 = getattr(cfg, "pendulum_w0_rad_s", 5.97)
+    p["d1_park"] = pack_pair(3142 if park is None or park >= math.pi else _units("init.park_swing_rad", park, 1e-3),
+                             _units("init.pendulum_w0_rad_s", w0, 1e-3))
     p["d1_transport_speed"] = cfg.init_transport_speed_m_s
     p["d1_release_x"] = cfg.init_release_x_m
     p["d1_x0"] = cfg.initial_state[0]

@@ -13,7 +13,7 @@ from typing import ClassVar
 from mflc.errors import DecodeError, EncodeError
 
 PROTOCOL_VERSION = 1
-SCHEMA_HASH = 0x06D74E7D
+SCHEMA_HASH = 0x66FCEDB8
 MAX_PAYLOAD = 520
 TABLE_CHUNK_SIZE = 512
 
@@ -1052,8 +1052,8 @@ PARAMS: dict[str, ParamInfo] = {
     "d1_init_att_w": ParamInfo(38, "d1_init_att_w", "q16", -65536000, 65536000, 0, False, 'init_control: k_att_w [V s/rad]'),
     "d1_init_att": ParamInfo(39, "d1_init_att", "q16", -65536000, 65536000, 262144, False, 'init_control: k_att [V]'),
     "d1_capture": ParamInfo(40, "d1_capture", "i32", -2147483648, 2147483647, 262144350, False, 'capture region |theta| < lo and |omega| < hi, packed lo | hi << 16 (int16 each): lo [1e-3 rad], hi [1e-3 rad/s]; hi is also the over-speed threshold'),
-    "d1_over_speed_angle": ParamInfo(41, "d1_over_speed_angle", "q16", 0, 209715, 22938, False, 'over speed: |theta| < this with |omega| >= the capture speed [rad]'),
-    "d1_fall_angle": ParamInfo(42, "d1_fall_angle", "q16", 0, 209715, 52429, False, 'hold lost (fell) when |theta| > this; initialisation: upright while |theta| < this [rad]'),
+    "d1_angles": ParamInfo(41, "d1_angles", "i32", -2147483648, 2147483647, 52429150, False, "over speed when |theta| < lo with |omega| >= the capture speed; the hold is lost (fell) and the initialisation's upright phase ends when |theta| > hi; packed lo | hi << 16 (int16 each) [1e-3 rad]"),
+    "d1_park": ParamInfo(42, "d1_park", "i32", -2147483648, 2147483647, 391253062, False, 'initialisation: the cart parks at release_x while the swing amplitude acos(cos(pi - |theta|) - omega^2 / (2 w0^2)) > lo; packed lo [1e-3 rad] (>= 3142: never parks) | hi = w0 [1e-3 rad/s] << 16'),
     "d1_transport_speed": ParamInfo(43, "d1_transport_speed", "q16", 0, 655360, 13107, False, "initialisation: speed of the stabiliser's reference carrying an upright pendulum to release_x [m/s]"),
     "d1_release_x": ParamInfo(44, "d1_release_x", "q16", -655360, 655360, 0, False, 'initialisation: where the upright pendulum is released [m]'),
     "d1_x0": ParamInfo(45, "d1_x0", "q16", -655360, 655360, 0, False, "initialisation target x0 (the initial state's cart position) [m]"),
