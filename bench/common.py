@@ -57,7 +57,8 @@ def machine() -> dict:
         out = subprocess.run(["qemu-system-arm", "--version"], capture_output=True, text=True).stdout
         qemu = out.splitlines()[0] if out else None
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "qemu": qemu,
-            "system": f"{platform.system()} {platform.release()}"}
+            "system": f"{platform.system()} {platform.release()}",
+            "loadavg_1min": round(os.getloadavg()[0], 2)}  # wall-clock figures depend on what else runs
 
 
 def write_result(name: str, results: list[dict], notes: list[str] | None = None) -> Path:
