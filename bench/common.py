@@ -189,16 +189,21 @@ def configure(fw: FirmwareClient, design: str, *, decisions_every: int = 3) -> N
     fw.set_mode(M.Mode.LOCKSTEP, M.Policy.GREEDY, seed=1)
 
 
-def run_ticks(fw: FirmwareClient, frames: list[M.Message], act_cls: type, heartbeat_every: int = 20) -> int:
-    """Sends the frames in lockstep (HEARTBEAT every `heartbeat_every`); returns the number of ACT frames."""
+def run_ticks(fw: FirmwareClient, frames: list[M.Message], act_cls: type, heartbeat_every: int = 20,
+              stats: dict | None = None) -> int:
+    """Sends the frames in lockstep (HEARTBEAT every `heartbeat_every`); returns the number of ACT frames.
+    stats (optional) counts "decisions" (actuator flags bit3) and "experience" records."""
     n = 0
     for k, f in enumerate(frames):
         if heartbeat_every and k % heartbeat_every == 0:
             fw.heartbeat(k)
         fw.send(f)
-        a = fw.wait_for(act_cls, what="actuator frame", keep=False)
+        a = fw.wait_for(act_cls, what="actuator frame", keep=True)
         if a.tick != f.tick:  # type: ignore[attr-defined]
             raise RuntimeError(f"lockstep: actuator frame for tick {a.tick}, expected {f.tick}")  # type: ignore[attr-defined]
+        if stats is not None:
+            stats["decisions"] = stats.get("decisions", 0) + (1 if a.flags & 8 else 0)
+            stats["experience"] = stats.get("experience", 0) + sum(isinstance(m, M.ExperienceMsg) for m in fw._queue)
         fw._queue.clear()
         n += 1
     return n

@@ -67,7 +67,7 @@ def by_function(per_addr: dict[int, int], starts, syms) -> dict[str, int]:
     return out
 
 
-def qemu_run(design: str, n_ticks: int, idle_s: float, out: Path) -> str | None:
+def qemu_run(design: str, n_ticks: int, idle_s: float, out: Path, stats: dict | None = None) -> str | None:
     """One QEMU session with the counting plugin: set-up, n_ticks lockstep ticks, idle_s seconds idle."""
     fw = C.open_session("qemu", icount=None, extra_args=("-plugin", f"{C.PLUGIN},outfile={out}"))
     try:
@@ -75,7 +75,7 @@ def qemu_run(design: str, n_ticks: int, idle_s: float, out: Path) -> str | None:
         if why:
             return why
         frames = C.sensor_frames(design, n_ticks)
-        C.run_ticks(fw, frames, getattr(C.M, C.SENSOR[design][1]))
+        C.run_ticks(fw, frames, getattr(C.M, C.SENSOR[design][1]), stats=stats)
         if idle_s:
             time.sleep(idle_s)
         fw.heartbeat(0)
@@ -87,10 +87,12 @@ def qemu_run(design: str, n_ticks: int, idle_s: float, out: Path) -> str | None:
 
 def measure(design: str, n_a: int, n_b: int, tmp: Path, starts, syms) -> dict:
     files = {k: tmp / f"{design}_{k}.txt" for k in ("a", "b")}
-    why = qemu_run(design, n_a, 0.0, files["a"])
+    sa: dict = {}
+    sb: dict = {}
+    why = qemu_run(design, n_a, 0.0, files["a"], sa)
     if why:
         return {"skipped": why}
-    qemu_run(design, n_b, 0.0, files["b"])
+    qemu_run(design, n_b, 0.0, files["b"], sb)
     counts = {k: read_counts(files[k]) for k in ("a", "b")}
     f = {k: by_function(v, starts, syms) for k, v in counts.items()}
     tot = {k: sum(v.values()) for k, v in f.items()}
@@ -105,7 +107,9 @@ def measure(design: str, n_a: int, n_b: int, tmp: Path, starts, syms) -> dict:
     wake = timer / max(1, irq["b"] - irq["a"])
     funcs = {name: (f["b"].get(name, 0) - f["a"].get(name, 0)) / (n_b - n_a) for name in set(f["a"]) | set(f["b"])}
     top = sorted(((v, k) for k, v in funcs.items() if v > 0.5), reverse=True)
-    return {"per_tick": per_tick, "raw_per_tick": raw / (n_b - n_a), "systick_irqs": irq["b"] - irq["a"],
+    dec = (sb.get("decisions", 0) - sa.get("decisions", 0)) / (n_b - n_a)
+    exp = (sb.get("experience", 0) - sa.get("experience", 0)) / (n_b - n_a)
+    return {"per_tick": per_tick, "decisions_per_tick": dec, "experience_per_tick": exp, "raw_per_tick": raw / (n_b - n_a), "systick_irqs": irq["b"] - irq["a"],
             "wake_cost": wake, "top": [(k, round(v, 1)) for v, k in top[:25]]}
 
 
@@ -132,9 +136,12 @@ def main(argv: list[str] | None = None) -> int:
                                     "instructions", "qemu", design=d, target=TARGET, label=args.label,
                                     uncorrected=round(m["raw_per_tick"], 1), systick_irqs=m["systick_irqs"],
                                     systick_timer_insns_per_irq=round(m["wake_cost"], 1), ticks=args.nb - args.na,
+                                    decisions_per_tick=round(m["decisions_per_tick"], 3),
+                                    experience_per_tick=round(m["experience_per_tick"], 3),
                                     per_function=m["top"]))
             print(f"  {d}: {m['per_tick']:.1f} instructions/tick (uncorrected {m['raw_per_tick']:.1f}, "
-                  f"{m['systick_irqs']} SysTick irqs x {m['wake_cost']:.0f})")
+                  f"{m['systick_irqs']} SysTick irqs; {m['decisions_per_tick']:.2f} decisions, "
+                  f"{m['experience_per_tick']:.2f} EXPERIENCE records per tick)")
             for name, v in m["top"][:14]:
                 print(f"      {v:8.1f}  {name}")
     p = C.write_result("insn_per_tick", results, notes)
