@@ -67,6 +67,23 @@ void *memset(void *dst, int c, size_t n)
         }
         uint32_t w = 0x01010101u * (uint8_t)c;
         uint32_t *dw = (uint32_t *)(void *)d;
+#if defined(__thumb2__)
+        /* 32 bytes per pass with two 4-register store-multiples (the unions cleared are ~0.5 KB) */
+        if (n >= 32u) {
+            register uint32_t w0 __asm__("r3") = w;
+            register uint32_t w1 __asm__("r4") = w;
+            register uint32_t w2 __asm__("r5") = w;
+            register uint32_t w3 __asm__("r6") = w;
+            do {
+                __asm__ volatile("stmia %0!, {%1, %2, %3, %4}\n\t"
+                                 "stmia %0!, {%1, %2, %3, %4}"
+                                 : "+r"(dw)
+                                 : "r"(w0), "r"(w1), "r"(w2), "r"(w3)
+                                 : "memory");
+                n -= 32u;
+            } while (n >= 32u);
+        }
+#endif
         for (; n >= 16u; n -= 16u, dw += 4) {
             dw[0] = w;
             dw[1] = w;
