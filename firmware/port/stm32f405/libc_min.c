@@ -1,9 +1,9 @@
 /* libc_min.c - the four functions GCC may call even in freestanding code (the image links -nostdlib).
  *
  * memcpy and memset work a word at a time (memset 32 bytes per pass with store-multiples, memcpy 16) once
- * the destination is aligned: the
- * application clears and copies whole message unions (hundreds of bytes) on every control tick, and a byte
- * loop made them the largest item of the per-tick instruction count (docs/BENCHMARKS.md). memmove and
+ * the destination is aligned: the application clears and copies whole message unions (hundreds of bytes)
+ * on every control tick, and a byte loop made them the largest item of the per-tick instruction count
+ * (docs/BENCHMARKS.md). memmove and
  * memcmp stay byte loops. This file is built with -fno-tree-loop-distribute-patterns so GCC does not turn
  * the loops back into calls to themselves.
  */
