@@ -112,7 +112,10 @@ class D1Trainer:
         self.prog = Progress(cfg.name, self.seed)
         self._stop = False
         overrides = {k: v for k, v in cfg.plant_overrides.items() if k in CartPendulumParams.__dataclass_fields__}
-        params = CartPendulumParams(**overrides) if overrides else CartPendulumParams()
+        # the rail ends beyond the learning range (as the float reference, which ends a trial at the range),
+        # unless the experiment file says where they are
+        overrides.setdefault("track_limit_m", max(abs(v) for v in cfg.learning_range_m) + 0.5)
+        params = CartPendulumParams(**overrides)
         cons = Constraints(cart_interval_m=cfg.cart_interval_m,
                            tip_boxes=tuple(TipBox(*b) for b in cfg.tip_boxes)) if (cfg.cart_interval_m or cfg.tip_boxes) else None
         self.plant = CartPendulum(params, seed=self.seed, constraints=cons)
@@ -290,6 +293,22 @@ class D1Trainer:
                 prev_swing = self._update(e, prev_swing, learn)
                 if e.next_action == 0xFFFF:
                     ended = e
+            if term and ended is None:
+                # the plant hit its rail: show the firmware that observation (it ends the trial, out of range) ...
+                act2, exps2 = self.fw.step_cart(self.tick, x, xd, th, w)
+                self.tick += 1
+                for e in exps2:
+                    prev_swing = self._update(e, prev_swing, learn)
+                    if e.next_action == 0xFFFF:
+                        ended = e
+                if ended is None:  # ... or, if it did not, end the trial from the host (reason: time)
+                    self.fw.episode(2, k, wait=False)
+                    act2, exps2 = self.fw.step_cart(self.tick, x, xd, th, w)
+                    self.tick += 1
+                    for e in exps2:
+                        prev_swing = self._update(e, prev_swing, learn)
+                        if e.next_action == 0xFFFF:
+                            ended = e
             reset_needed = bool(act.flags & FLAG_OPERATOR_RESET) or term
             since_end += 1
             if ended is None and not reset_needed:
