@@ -347,7 +347,9 @@ static void after_tick(app_t *a)
     uint8_t ev = failsafe_take_events(&a->fs);
     if (ev & FAILSAFE_EVT_ENTERED) {
         a->failsafes++;
-        send_text(a, MFLC_SEVERITY_WARNING, APP_EVT_FAILSAFE_ENTERED, "failsafe engaged: host link silent");
+        send_text(a, MFLC_SEVERITY_WARNING, APP_EVT_FAILSAFE_ENTERED,
+                  (a->fs.reasons & FAILSAFE_REASON_LINK) ? "failsafe engaged: host link silent"
+                                                         : "failsafe engaged: constraint guard");
     }
     if (ev & FAILSAFE_EVT_RELEASED) {
         send_text(a, MFLC_SEVERITY_NOTICE, APP_EVT_FAILSAFE_RELEASED, "failsafe released: host link back");

@@ -163,7 +163,7 @@ typedef struct {
     int16_t omega; /* pole angular velocity, +-32.767 rad/s [rad/s, x0.001] */
 } mflc_hil_cart_t;
 
-/* HIL_DRONE (sim->fw): Drone state for one tick (D2 drone): position and velocity (NED-free local frame x east, y north, z up) and attitude. */
+/* HIL_DRONE (sim->fw): Drone state for one tick (D2 drone): position and velocity in the vehicle's local NED frame (x north, y east, z down, as MAVLink LOCAL_POSITION_NED) and attitude (roll, pitch, yaw as MAVLink ATTITUDE). */
 typedef struct {
     uint16_t tick; /* tick number (wraps) */
     int16_t pos[3]; /* x, y, z position [m, x0.001] */

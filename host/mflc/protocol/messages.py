@@ -287,7 +287,7 @@ class HilCartMsg(Message):
 
 @dataclass
 class HilDroneMsg(Message):
-    """Drone state for one tick (D2 drone): position and velocity (NED-free local frame x east, y north, z up) and attitude. (sim->fw)"""
+    """Drone state for one tick (D2 drone): position and velocity in the vehicle's local NED frame (x north, y east, z down, as MAVLink LOCAL_POSITION_NED) and attitude (roll, pitch, yaw as MAVLink ATTITUDE). (sim->fw)"""
 
     ID: ClassVar[int] = 6
     NAME: ClassVar[str] = "HIL_DRONE"
