@@ -21,6 +21,31 @@ uint16_t mflc_crc16_update(uint16_t crc, const uint8_t *data, size_t len)
     return crc;
 }
 
+/* COBS encoder state: out[code_at] receives the code of the block being written, o is the next free byte. */
+typedef struct {
+    uint8_t *out;
+    size_t o, code_at;
+    uint8_t code;
+} cobs_enc_t;
+
+/* One byte through COBS: each block is a code byte (distance to the next zero, 0xFF = 254 data bytes and no
+ * zero) followed by its data. */
+static inline void cobs_put(cobs_enc_t *e, uint8_t b)
+{
+    if (b == 0) {
+        e->out[e->code_at] = e->code;
+        e->code_at = e->o++;
+        e->code = 1;
+    } else {
+        e->out[e->o++] = b;
+        if (++e->code == 0xFFu) {
+            e->out[e->code_at] = e->code;
+            e->code_at = e->o++;
+            e->code = 1;
+        }
+    }
+}
+
 int mflc_frame_encode(const mflc_msg_t *msg, uint8_t *out, size_t cap)
 {
     const mflc_msg_info_t *info = mflc_msg_info(msg->id);
@@ -33,37 +58,26 @@ int mflc_frame_encode(const mflc_msg_t *msg, uint8_t *out, size_t cap)
     if (n < 0) {
         return n;
     }
-    size_t rlen = 1u + (size_t)n;
-    uint16_t crc = mflc_crc16_update(0xFFFFu, raw, rlen);
-    crc = mflc_crc16_update(crc, &info->crc_extra, 1);
-    raw[rlen++] = (uint8_t)(crc & 0xFFu);
-    raw[rlen++] = (uint8_t)(crc >> 8);
-
-    /* COBS: each block is a code byte (distance to the next zero, 0xFF = 254 data bytes, no zero) + data. */
+    size_t blen = 1u + (size_t)n;     /* id + payload */
+    size_t rlen = blen + 2u;          /* + crc16 */
     size_t worst = rlen + rlen / 254u + 2u;
     if (cap < worst) {
         return -MFLC_ERROR_NOSPACE;
     }
-    size_t o = 1, code_at = 0;
-    uint8_t code = 1;
-    for (size_t i = 0; i < rlen; i++) {
-        if (raw[i] == 0) {
-            out[code_at] = code;
-            code_at = o++;
-            code = 1;
-        } else {
-            out[o++] = raw[i];
-            code++;
-            if (code == 0xFFu) {
-                out[code_at] = code;
-                code_at = o++;
-                code = 1;
-            }
-        }
+    /* one pass: CRC-16 and COBS of id + payload together, then the CRC (with crc_extra) through COBS */
+    cobs_enc_t e = {out, 1u, 0u, 1u};
+    uint16_t crc = 0xFFFFu;
+    for (size_t i = 0; i < blen; i++) {
+        uint8_t b = raw[i];
+        crc = (uint16_t)((crc >> 8) ^ k_crc16[(uint8_t)(crc ^ b)]);
+        cobs_put(&e, b);
     }
-    out[code_at] = code;
-    out[o++] = 0x00u;
-    return (int)o;
+    crc = (uint16_t)((crc >> 8) ^ k_crc16[(uint8_t)(crc ^ info->crc_extra)]);
+    cobs_put(&e, (uint8_t)(crc & 0xFFu));
+    cobs_put(&e, (uint8_t)(crc >> 8));
+    out[e.code_at] = e.code;
+    out[e.o++] = 0x00u;
+    return (int)e.o;
 }
 
 /* COBS-decodes src[0..len) into dst (dst == src allowed: the write index never overtakes the read index).
