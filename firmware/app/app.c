@@ -394,6 +394,17 @@ static void run_tick(app_t *a)
     tick_boundary(a);
     a->tick++;
     failsafe_tick(&a->fs);
+    if (a->guard_release) {
+        a->guard_release = false;
+        q16_t x = 0, th = 0;
+        if (a->sensor.id == MFLC_MSG_HIL_CART) {
+            x = app_from_raw(a->sensor.u.hil_cart.x, 10000);
+            th = app_from_raw(a->sensor.u.hil_cart.theta, 10000);
+        }
+        if (failsafe_clear_guard(&a->fs, x, th) < 0) {
+            send_text(a, MFLC_SEVERITY_CRITICAL, APP_EVT_GUARD, "constraint guard kept: rig still beyond its limits");
+        }
+    }
     bool running = a->configured && (a->mode == MFLC_MODE_LOCKSTEP || a->mode == MFLC_MODE_FREE_RUN);
     if (a->design != NULL) {
         a->design->tick(a, running);
@@ -648,6 +659,9 @@ static void on_episode(app_t *a, const mflc_episode_t *e)
     a->episode_target[0] = e->target[0];
     a->episode_target[1] = e->target[1];
     if (e->command == 1u) {
+        /* a new episode: the operator (or the simulator) put the rig back, so a latched constraint guard is
+         * released at the next tick if that tick's sensor frame is inside the limits again */
+        a->guard_release = (a->fs.reasons & FAILSAFE_REASON_GUARD) != 0u;
         a->design->reset(a);
     } else {
         /* the host ends the episode, or saw a constraint it alone can detect (the pendulum tip) */

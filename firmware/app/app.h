@@ -114,6 +114,7 @@ typedef struct {
     mflc_msg_t sensor;           /* latest HIL sensor frame (its id selects the member) */
     bool configured;             /* stores and controllers built from the parameters */
     bool keep_tables;            /* configure() keeps tables whose shape did not change */
+    bool guard_release;          /* EPISODE start: release a latched constraint guard at the next tick */
     const app_design_t *design;
     uint8_t section;             /* control section of the last tick (telemetry) */
     int16_t episode_target[2];   /* EPISODE.target [1e-3 m] */

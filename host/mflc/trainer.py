@@ -38,6 +38,7 @@ FRAC_BITS = 12
 EV_SUCCESS, EV_CART, EV_TIP, EV_RANGE, EV_END, EV_RENEWALS, EV_OVERSPEED = 0x01, 0x02, 0x04, 0x08, 0x20, 0x40, 0x80
 REASONS = {0: "renewal", 1: "inverted", 2: "constraint", 3: "range", 4: "renewals", 5: "time", 6: "fell"}
 FLAG_OPERATOR_RESET = 0x10
+FLAG_GUARD = 0x02
 
 
 def trial_seed(seed: int, k: int) -> int:
@@ -129,7 +130,13 @@ class D1Trainer:
         from mflc.learning.d1_params import firmware_params
 
         self.fw.set_mode(M.Mode.IDLE)
-        self.fw.set_params(firmware_params(self.cfg))
+        params = firmware_params(self.cfg)
+        # the firmware's constraint guard (hard limits, safe mode) sits between the learning range and the rail
+        rail = self.plant.params.track_limit_m
+        edge = max(abs(v) for v in self.cfg.learning_range_m)
+        params.setdefault("track_max", min(rail, edge + 0.8 * (rail - edge)) if math.isfinite(rail) else edge + 0.4)
+        params.setdefault("track_min", -params["track_max"])
+        self.fw.set_params(params)
         self.push_knowledge()
 
     def push_knowledge(self) -> None:
@@ -309,7 +316,9 @@ class D1Trainer:
                         prev_swing = self._update(e, prev_swing, learn)
                         if e.next_action == 0xFFFF:
                             ended = e
-            reset_needed = bool(act.flags & FLAG_OPERATOR_RESET) or term
+            # operator reset: the firmware waits for one (init timeout, episode over) or its constraint guard
+            # engaged (hard limit: safe mode until the rig is put back and a new episode starts)
+            reset_needed = bool(act.flags & (FLAG_OPERATOR_RESET | FLAG_GUARD)) or term
             since_end += 1
             if ended is None and not reset_needed:
                 if since_end > watchdog:
