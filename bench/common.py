@@ -102,7 +102,7 @@ def open_session(on: str, *, pin_cpu: int | None = None, icount: str | None = "s
         proc = QemuFirmware(icount=icount, extra_args=extra_args, pin_cpu=pin_cpu)
     fw = FirmwareClient(ProcessTransport(proc))
     try:
-        fw.hello()
+        fw.hello(timeout=20.0)  # a loaded machine can take seconds to start QEMU (with a plugin)
     except BaseException:
         fw.close()
         raise
