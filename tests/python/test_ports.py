@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from hil_sim.firmware_proc import NativeFirmware, QemuFirmware, native_build_dir, pin_self, stm32_build_dir
+from hil_sim.firmware_proc import NativeFirmware, QemuFirmware, native_build_dir, stm32_build_dir
 
 BOARD_POSIX = 1
 BOARD_STM32F405 = 2
@@ -67,18 +67,6 @@ def _check_echo_all_bytes(fw) -> None:
     values = bytes(range(256))
     fw.write(b"".join(b"E" + bytes([v]) for v in values))
     assert fw.read(256, timeout=10.0) == values
-
-
-def _echo_rate(fw, seconds: float = 1.0) -> float:
-    n = 0
-    t0 = time.perf_counter()
-    end = t0 + seconds
-    while time.perf_counter() < end:
-        for _ in range(100):
-            fw.write(b"E\x5a")
-            assert fw.read(1, timeout=5.0) == b"\x5a"
-        n += 100
-    return n / (time.perf_counter() - t0)
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -203,24 +191,6 @@ def test_qemu_hardfault_is_reported(qemu_image):
 # ---------------------------------------------------------------- measurement (prints, never fails on speed)
 @pytest.mark.native
 @pytest.mark.qemu
-def test_measure_echo_round_trips(native_bin, qemu_image, capsys):
-    cpu = pin_self()  # MFLC_PIN_CPU: firmware and this process on one core
-    rows = []
-    for link in ("pipe", "socketpair", "pty", "tcp"):
-        with NativeFirmware(native_bin, link=link) as fw:
-            _ready(fw)
-            rows.append((f"native {link}", _echo_rate(fw)))
-    for icount in ("shift=0,sleep=off", None):
-        with QemuFirmware(qemu_image, icount=icount) as fw:
-            _ready(fw)
-            rows.append((f"qemu icount={icount}", _echo_rate(fw)))
-    with capsys.disabled():
-        print(f"\n1-byte echo round trips/s (pinned to CPU {cpu}):" if cpu is not None
-              else "\n1-byte echo round trips/s (unpinned):")
-        for name, rate in rows:
-            print(f"  {name:28s} {rate:10.0f}")
-
-
 # ---------------------------------------------------------------- outside clients (pyserial URLs, as the host uses)
 def _pyserial_round_trip(url: str, board: int) -> None:
     """Open the link as the host does. pyserial discards pending input when it opens a port (so the banner
