@@ -100,7 +100,7 @@ def open_session(on: str, *, pin_cpu: int | None = None, icount: str | None = "s
         proc = NativeFirmware(binary=binary, pin_cpu=pin_cpu)
     else:
         proc = QemuFirmware(icount=icount, extra_args=extra_args, pin_cpu=pin_cpu)
-    fw = FirmwareClient(ProcessTransport(proc))
+    fw = FirmwareClient(ProcessTransport(proc), timeout=10.0)  # stalls of seconds happen on a loaded VM
     try:
         fw.hello(timeout=20.0)  # a loaded machine can take seconds to start QEMU (with a plugin)
     except BaseException:

@@ -108,16 +108,23 @@ def main(argv: list[str] | None = None) -> int:
         for pinned in (True, False):
             tag = "pinned to CPU 0" if pinned else "unpinned"
             for what, fn in (("lockstep round trips/s (client)", client_rate), ("firmware alone (batched) ticks/s", batched_rate)):
-                rates = []
+                rates, errors = [], []
                 for _ in range(args.runs):
                     if pinned:
                         os.sched_setaffinity(0, {0})
                     try:
                         rates.append(fn(on, n, 0 if pinned else None))
+                    except Exception as e:  # a run that stalls is reported, not fatal
+                        errors.append(f"{type(e).__name__}: {e}")
                     finally:
                         os.sched_setaffinity(0, all_cpus)
+                if not rates:
+                    print(f"  {on:>6} {what}, {tag}: every run failed: {errors[-1]}")
+                    continue
                 med = C.median(rates)
                 extra = {"runs": [round(r, 1) for r in rates], "ticks": n, "pinned": pinned}
+                if errors:
+                    extra["failed_runs"] = errors
                 if on.startswith("qemu"):
                     extra["simulated_s_per_wall_s"] = round(med / 100, 2)
                 results.append(C.result(f"{what}, {tag}", round(med, 1), "ticks/s", on, **extra))
