@@ -127,7 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     results, notes = [], []
     with tempfile.TemporaryDirectory(prefix="mflc-insn-") as td:
         for d in args.designs:
-            m = measure(d, args.na, args.nb, Path(td), starts, syms)
+            try:
+                m = measure(d, args.na, args.nb, Path(td), starts, syms)
+            except Exception as e:  # e.g. QEMU did not start in time on a loaded machine: note it, go on
+                m = {"skipped": f"run failed: {type(e).__name__}: {e}"}
             if "skipped" in m:
                 notes.append(f"{d}: skipped ({m['skipped']})")
                 print(f"  {d}: skipped ({m['skipped']})")
