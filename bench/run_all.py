@@ -34,6 +34,7 @@ BENCHES = {
     "table_transfer": (None, lambda q: ["--runs", "3"] if q else []),
     "jitter": (None, lambda q: ["--seconds", "2"] if q else []),
     "throughput": (None, lambda q: ["--runs", "1", "--native-ticks", "2000", "--qemu-ticks", "800"] if q else []),
+    "training": (None, lambda q: ["--episodes", "40"] if q else []),
 }
 
 
