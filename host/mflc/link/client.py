@@ -165,7 +165,7 @@ class FirmwareClient:
 
     # -------------------------------------------------------------------------------- session
 
-    def hello(self, timeout: float = 5.0) -> FirmwareInfo:
+    def hello(self, timeout: float = 15.0) -> FirmwareInfo:
         """Handshake; retries HELLO until answered (a booting board drops early bytes).
 
         Raises VersionMismatchError naming both sides' protocol versions and schema hashes.

@@ -195,7 +195,9 @@ def open_transport(conn: str, **kw: Any) -> Transport:
 
         path = conn.split(":", 1)[1] if ":" in conn else None
         try:
-            return ProcessTransport(QemuFirmware(image=path, pin_cpu=kw.get("pin_cpu")))
+            # lockstep does not need QEMU's icount (results are bit-identical either way: the frames tick the
+            # firmware, not its SysTick), and without it QEMU exchanges frames 1.4-2.5x faster
+            return ProcessTransport(QemuFirmware(image=path, pin_cpu=kw.get("pin_cpu"), icount=kw.get("icount")))
         except (FirmwareError, OSError) as e:
             raise LinkError(f"cannot start the QEMU firmware image: {e}") from e
     if conn.startswith("can:"):
