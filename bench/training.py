@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> None:
             for n, full in runs:
                 t0 = time.perf_counter()
                 s, _ = run_training("d1_subject1_constructed", on, trials=n, out=Path(tmp) / f"{on}-{n}",
-                                    progress=False, quiet=True)
+                                    progress=False, quiet=True, pin="auto")
                 wall = time.perf_counter() - t0
                 eps = s["trials"] / s["wall_time_s"]
                 label = "full schedule" if full else f"{s['trials']} episodes"

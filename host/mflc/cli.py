@@ -72,9 +72,31 @@ def cmd_list(_: argparse.Namespace) -> int:
     return 0
 
 
+def pin_cpu(spec: str | None) -> int | None:
+    """Pins this process (and so the firmware process it starts, which inherits it) to one CPU.
+
+    Lockstep is a ping-pong between two processes: on these small VMs a wake-up on the other CPU costs tens
+    of microseconds, so both on one core run about 3x faster (docs/BENCHMARKS.md). spec: "auto" (default:
+    $MFLC_PIN_CPU, else a CPU chosen by process id so parallel runs spread), "none", or a CPU number.
+    """
+    if spec in (None, "none") or not hasattr(os, "sched_setaffinity"):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    if spec == "auto":
+        env = os.environ.get("MFLC_PIN_CPU")
+        cpu = int(env) if env not in (None, "") else cpus[os.getpid() % len(cpus)]
+    else:
+        cpu = int(spec)
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except OSError as e:
+        raise MflcError(f"cannot pin to CPU {cpu}: {e}") from e
+    return cpu
+
+
 def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: int | None = None,
                  out: Path | None = None, resume: bool = False, checkpoint_every: int = 100,
-                 progress: bool = True, quiet: bool = False) -> tuple[dict[str, Any], Path]:
+                 progress: bool = True, quiet: bool = False, pin: str | None = None) -> tuple[dict[str, Any], Path]:
     """Trains one experiment end to end; returns its summary and the run directory."""
     from mflc.learning.experiment import load_d1
     from mflc.link.client import open_firmware
@@ -85,7 +107,16 @@ def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: in
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt = run_dir / "checkpoint.npz"
     conn = connection(firmware)
-    fw = open_firmware(conn)
+    local = conn.startswith(("native", "qemu"))
+    old_affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    if local:
+        pin_cpu(pin)  # the firmware process started next inherits the CPU
+    try:
+        fw = open_firmware(conn)
+    except BaseException:
+        if old_affinity is not None:
+            os.sched_setaffinity(0, old_affinity)
+        raise
     try:
         total = cfg.episodes_learning + cfg.episodes_eval if cfg.mode == "episodes" else None
         if trials is not None:
@@ -132,6 +163,8 @@ def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: in
         return summary, run_dir
     finally:
         fw.close()
+        if old_affinity is not None:
+            os.sched_setaffinity(0, old_affinity)
 
 
 def _plots(cfg: Any, tr: Any, summary: dict[str, Any], run_dir: Path) -> None:
@@ -146,7 +179,7 @@ def _plots(cfg: Any, tr: Any, summary: dict[str, Any], run_dir: Path) -> None:
 
 def cmd_train(a: argparse.Namespace) -> int:
     run_training(a.experiment, a.firmware, trials=a.trials, seed=a.seed, out=Path(a.out) if a.out else None,
-                 resume=a.resume, checkpoint_every=a.checkpoint_every, progress=not a.no_progress)
+                 resume=a.resume, checkpoint_every=a.checkpoint_every, progress=not a.no_progress, pin=a.pin)
     if a.report:
         from mflc.report import write_report
 
@@ -284,6 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--checkpoint-every", type=int, default=100, help="trials between checkpoints")
     t.add_argument("--no-progress", action="store_true")
     t.add_argument("--report", help="also write the Markdown report to this path")
+    t.add_argument("--pin", default="auto", help="CPU for the trainer and a local firmware: auto | none | N")
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("eval", help="evaluate a saved knowledge greedily")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import queue
 import subprocess
 import sys
 import time
@@ -37,15 +38,24 @@ def chapter2(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict]:
     need(build_dir("native") / "mflc_fw", "native firmware")
     runs = Path(os.environ.get("MFLC_CHAPTER2_RUNS", tmp_path_factory.mktemp("runs")))
 
+    cpus: queue.Queue[int] = queue.Queue()
+    for c in sorted(os.sched_getaffinity(0))[:2]:
+        cpus.put(c)
+
     def train(name: str) -> tuple[str, float]:
-        t0 = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "mflc.cli", "train", name, "--out", str(runs / name / "native"),
-                            "--no-progress"], cwd=ROOT, capture_output=True, text=True, timeout=3000)
-        assert r.returncode == 0, r.stderr[-2000:]
-        return name, time.perf_counter() - t0
+        cpu = cpus.get()  # one CPU per parallel run: trainer and firmware pinned together on it
+        try:
+            t0 = time.perf_counter()
+            r = subprocess.run([sys.executable, "-m", "mflc.cli", "train", name, "--out",
+                                str(runs / name / "native"), "--no-progress", "--pin", str(cpu)],
+                               cwd=ROOT, capture_output=True, text=True, timeout=3000)
+            assert r.returncode == 0, r.stderr[-2000:]
+            return name, time.perf_counter() - t0
+        finally:
+            cpus.put(cpu)
 
     t0 = time.perf_counter()
-    with ThreadPoolExecutor(max_workers=2) as ex:
+    with ThreadPoolExecutor(max_workers=cpus.qsize()) as ex:
         walls = dict(ex.map(train, EXPERIMENTS))
     total = time.perf_counter() - t0
     res = {n: json.loads((runs / n / "native" / "results.json").read_text()) for n in EXPERIMENTS}
