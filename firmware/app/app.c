@@ -109,7 +109,7 @@ static void send_error(app_t *a, uint8_t msg_id, int code, uint32_t detail)
     app_send(a);
 }
 
-static void send_text(app_t *a, uint8_t severity, uint16_t code, const char *text)
+void app_send_text(app_t *a, uint8_t severity, uint16_t code, const char *text)
 {
     memset(&a->out, 0, sizeof a->out);
     a->out.id = MFLC_MSG_TEXT;
@@ -347,15 +347,15 @@ static void after_tick(app_t *a)
     uint8_t ev = failsafe_take_events(&a->fs);
     if (ev & FAILSAFE_EVT_ENTERED) {
         a->failsafes++;
-        send_text(a, MFLC_SEVERITY_WARNING, APP_EVT_FAILSAFE_ENTERED,
+        app_send_text(a, MFLC_SEVERITY_WARNING, APP_EVT_FAILSAFE_ENTERED,
                   (a->fs.reasons & FAILSAFE_REASON_LINK) ? "failsafe engaged: host link silent"
                                                          : "failsafe engaged: constraint guard");
     }
     if (ev & FAILSAFE_EVT_RELEASED) {
-        send_text(a, MFLC_SEVERITY_NOTICE, APP_EVT_FAILSAFE_RELEASED, "failsafe released: host link back");
+        app_send_text(a, MFLC_SEVERITY_NOTICE, APP_EVT_FAILSAFE_RELEASED, "failsafe released: host link back");
     }
     if (ev & FAILSAFE_EVT_GUARD) {
-        send_text(a, MFLC_SEVERITY_CRITICAL, APP_EVT_GUARD, "constraint guard: track limit");
+        app_send_text(a, MFLC_SEVERITY_CRITICAL, APP_EVT_GUARD, "constraint guard: track limit");
     }
     uint32_t tt = (uint32_t)P(a, MFLC_PARAM_TELEMETRY_TICKS);
     if (tt != 0u && a->tick % tt == 0u) {
@@ -384,7 +384,7 @@ static void tick_boundary(app_t *a)
 {
     for (unsigned t = 0; t < a->n_tables; t++) {
         if (qtable_tick_boundary(&a->store[t])) {
-            send_text(a, MFLC_SEVERITY_INFO, APP_EVT_TABLE_SWAPPED, "table swapped at tick boundary");
+            app_send_text(a, MFLC_SEVERITY_INFO, APP_EVT_TABLE_SWAPPED, "table swapped at tick boundary");
         }
     }
 }
@@ -402,7 +402,7 @@ static void run_tick(app_t *a)
             th = app_from_raw(a->sensor.u.hil_cart.theta, 10000);
         }
         if (failsafe_clear_guard(&a->fs, x, th) < 0) {
-            send_text(a, MFLC_SEVERITY_CRITICAL, APP_EVT_GUARD, "constraint guard kept: rig still beyond its limits");
+            app_send_text(a, MFLC_SEVERITY_CRITICAL, APP_EVT_GUARD, "constraint guard kept: rig still beyond its limits");
         }
     }
     bool running = a->configured && (a->mode == MFLC_MODE_LOCKSTEP || a->mode == MFLC_MODE_FREE_RUN);

@@ -35,6 +35,9 @@ pd_config_t app_pd_cfg(q16_t kp, q16_t kd, q16_t lim);
 MFLC_WARN_UNUSED int app_table_init(app_t *a, unsigned id, uint8_t kind, uint32_t n_states, uint32_t n_actions,
                                     uint32_t disc_hash);
 
+/* Sends a TEXT event (text truncated to the message's 64 bytes). */
+void app_send_text(app_t *a, uint8_t severity, uint16_t code, const char *text);
+
 /* Encodes a->out and writes it to the link. */
 void app_send(app_t *a);
 

@@ -193,21 +193,6 @@ static void d1_end(app_t *a, uint8_t why)
     }
 }
 
-static void d1_send_text(app_t *a, uint8_t severity, uint16_t code, const char *text)
-{
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_TEXT;
-    a->out.u.text.severity = severity;
-    a->out.u.text.code = code;
-    size_t n = 0;
-    while (n < sizeof a->out.u.text.text && text[n] != 0) {
-        a->out.u.text.text[n] = (uint8_t)text[n];
-        n++;
-    }
-    a->out.u.text.text_len = (uint16_t)n;
-    app_send(a);
-}
-
 static uint32_t d1_select_cb(void *ctx, uint32_t state)
 {
     app_t *a = ctx;
@@ -236,7 +221,7 @@ static void d1_tick(app_t *a, bool running)
             d1_send_record(a, in, &t.rec[i]);
         }
         if (t.flags & D1_TICK_INIT_TIMEOUT) {
-            d1_send_text(a, MFLC_SEVERITY_WARNING, APP_EVT_D1_INIT_TIMEOUT,
+            app_send_text(a, MFLC_SEVERITY_WARNING, APP_EVT_D1_INIT_TIMEOUT,
                          "init timeout: operator reset needed (EPISODE start)");
         }
         section = t.section;

@@ -287,26 +287,32 @@ class FirmwareClient:
             raise TableError(f"table must be 2-D [state][action], got shape {a.shape}")
         image = a.tobytes()
         crc = zlib.crc32(image) & 0xFFFFFFFF
-        self.send(M.TableBeginMsg(table_id=table_id, version=version, kind=0, n_states=a.shape[0],
-                                  n_actions=a.shape[1], frac_bits=frac_bits, default_value=0, n_records=0,
-                                  disc_hash=disc_hash, size=len(image), crc32=crc))
+        begin = M.TableBeginMsg(table_id=table_id, version=version, kind=0, n_states=a.shape[0],
+                                n_actions=a.shape[1], frac_bits=frac_bits, default_value=0, n_records=0,
+                                disc_hash=disc_hash, size=len(image), crc32=crc)
+        return self._transfer(begin, image, drop_chunks, max_rounds)
+
+    def _transfer(self, begin: M.TableBeginMsg, image: bytes, drop_chunks: Iterable[int] = (),
+                  max_rounds: int = 4) -> M.TableStatusMsg:
+        """TABLE_BEGIN, the chunks (resending what TABLE_STATUS reports missing), TABLE_COMMIT."""
+        self.send(begin)
         self.wait_for(M.TableStatusMsg, what="TABLE_BEGIN")
         cs = M.TABLE_CHUNK_SIZE
         n_chunks = -(-len(image) // cs)
-        todo = [c for c in range(n_chunks) if c not in set(drop_chunks)]
+        dropped = set(drop_chunks)
+        todo = [c for c in range(n_chunks) if c not in dropped]
         for _ in range(max_rounds):
             for c in todo:
-                self.send(M.TableChunkMsg(table_id=table_id, offset=c * cs, data=image[c * cs : (c + 1) * cs]),
+                self.send(M.TableChunkMsg(table_id=begin.table_id, offset=c * cs, data=image[c * cs : (c + 1) * cs]),
                           flush=False)
             self.flush()
-            st = self.table_status(table_id)
+            st = self.table_status(begin.table_id)
             if st.state != M.TableState.RECEIVING or st.missing == 0:
                 break
             todo = [st.first_missing + i for i in range(len(st.bitmap) * 8) if st.bitmap[i // 8] >> (i % 8) & 1]
             todo = [c for c in todo if c < n_chunks]
-        self.send(M.TableCommitMsg(table_id=table_id, version=version, crc32=crc))
-        st = self.wait_for(M.TableStatusMsg, what="TABLE_COMMIT")
-        return st
+        self.send(M.TableCommitMsg(table_id=begin.table_id, version=begin.version, crc32=begin.crc32))
+        return self.wait_for(M.TableStatusMsg, what="TABLE_COMMIT")
 
     def push_sparse_table(self, table_id: int, rows: dict[int, Iterable[int]], *, n_states: int, n_actions: int,
                           version: int, disc_hash: int, default_value: int = 0, frac_bits: int = 12,
@@ -327,25 +333,10 @@ class FirmwareClient:
             image += rec + bytes(stride - len(rec))
         image = bytes(image)
         crc = zlib.crc32(image) & 0xFFFFFFFF
-        self.send(M.TableBeginMsg(table_id=table_id, version=version, kind=1, n_states=n_states,
-                                  n_actions=n_actions, frac_bits=frac_bits, default_value=default_value,
-                                  n_records=len(rows), disc_hash=disc_hash, size=len(image), crc32=crc))
-        self.wait_for(M.TableStatusMsg, what="TABLE_BEGIN")
-        cs = M.TABLE_CHUNK_SIZE
-        n_chunks = -(-len(image) // cs)
-        todo = list(range(n_chunks))
-        for _ in range(max_rounds):
-            for c in todo:
-                self.send(M.TableChunkMsg(table_id=table_id, offset=c * cs, data=image[c * cs : (c + 1) * cs]),
-                          flush=False)
-            self.flush()
-            st = self.table_status(table_id)
-            if st.state != M.TableState.RECEIVING or st.missing == 0:
-                break
-            todo = [st.first_missing + i for i in range(len(st.bitmap) * 8) if st.bitmap[i // 8] >> (i % 8) & 1]
-            todo = [c for c in todo if c < n_chunks]
-        self.send(M.TableCommitMsg(table_id=table_id, version=version, crc32=crc))
-        return self.wait_for(M.TableStatusMsg, what="TABLE_COMMIT")
+        begin = M.TableBeginMsg(table_id=table_id, version=version, kind=1, n_states=n_states,
+                                n_actions=n_actions, frac_bits=frac_bits, default_value=default_value,
+                                n_records=len(rows), disc_hash=disc_hash, size=len(image), crc32=crc)
+        return self._transfer(begin, image, (), max_rounds)
 
     def pull_table(self, table_id: int, n_states: int, n_actions: int) -> np.ndarray:
         """Reads the active dense table back with TABLE_READ."""
