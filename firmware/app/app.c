@@ -232,6 +232,17 @@ void app_send_experience(app_t *a, uint8_t table, uint32_t state, uint16_t actio
     app_send(a);
 }
 
+void app_send_act_cart(app_t *a, uint16_t tick, q16_t volts, uint8_t section, uint8_t flags)
+{
+    memset(&a->out, 0, sizeof a->out);
+    a->out.id = MFLC_MSG_ACT_CART;
+    a->out.u.act_cart.tick = tick;
+    a->out.u.act_cart.volts = app_to_raw16(volts, 100);
+    a->out.u.act_cart.section = section;
+    a->out.u.act_cart.flags = flags;
+    app_send(a);
+}
+
 uint32_t app_select(app_t *a, unsigned table, uint32_t state, uint32_t n_actions)
 {
     uint32_t act = 0;

@@ -38,6 +38,9 @@ MFLC_WARN_UNUSED int app_table_init(app_t *a, unsigned id, uint8_t kind, uint32_
 /* Sends a TEXT event (text truncated to the message's 64 bytes). */
 void app_send_text(app_t *a, uint8_t severity, uint16_t code, const char *text);
 
+/* Sends the ACT_CART answering sensor frame `tick` (volts Q16.16, sent in 0.01 V). */
+void app_send_act_cart(app_t *a, uint16_t tick, q16_t volts, uint8_t section, uint8_t flags);
+
 /* Encodes a->out and writes it to the link. */
 void app_send(app_t *a);
 

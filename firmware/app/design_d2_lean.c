@@ -169,13 +169,7 @@ static void d2l_tick(app_t *a, bool running)
     flags |= (uint8_t)((phase & 3u) << 4);
     a->section = section;
 
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_ACT_CART;
-    a->out.u.act_cart.tick = in->tick;
-    a->out.u.act_cart.volts = app_to_raw16(volts, 100);
-    a->out.u.act_cart.section = section;
-    a->out.u.act_cart.flags = flags;
-    app_send(a);
+    app_send_act_cart(a, in->tick, volts, section, flags);
 }
 
 const app_design_t app_design_d2_lean = {
