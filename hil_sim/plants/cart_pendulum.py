@@ -3,7 +3,7 @@
 The pole is a rigid body hinged on the cart; the cart runs on a straight rail and is pushed by a
 DC motor whose command voltage is the action. Both accelerations are solved simultaneously from
 eq. 2.7 and 2.8 at every derivative evaluation (a 2x2 linear system), integrated with classic RK4
-using ``substeps`` steps per control period (default 5, i.e. 2 ms), the voltage held constant over the period
+using ``substeps`` steps per control period (default 2, i.e. 5 ms), the voltage held constant over the period
 (zero-order hold, as a 100 Hz firmware writes it).
 
 Conventions: ``theta = 0`` is upright, ``theta = pi`` hanging; positive ``theta`` is the pole leaning
@@ -102,7 +102,7 @@ class CartPendulumParams:
     motor_backemf_n_per_mps: float = 11.2  # k_e, N s/m (calibrated to Table 3.1)
     voltage_limit_v: float = 24.0  # command saturation, V
     dt_s: float = 0.01  # control period, s
-    substeps: int = 5  # RK4 steps per control period (2 ms; see ASSUMPTIONS.md)
+    substeps: int = 2  # RK4 steps per control period (5 ms; see ASSUMPTIONS.md)
     track_limit_m: float = 1.0  # hard rail end, |x| beyond it terminates the episode
 
     def __post_init__(self) -> None:
@@ -289,49 +289,94 @@ class CartPendulum:
         return self.constraints.check(float(self.state[0]), tx, th)
 
     def step(self, action: float) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """Apply ``action`` volts (clipped) for one control period; RK4 substeps."""
-        p = self.params
+        """Apply ``action`` volts (clipped) for one control period; RK4 substeps (Gymnasium API)."""
         v_cmd = float(action) if isinstance(action, (int, float)) else float(np.asarray(action, dtype=float).reshape(-1)[0])
-        if not math.isfinite(v_cmd):
-            raise PlantConfigError(f"non-finite action {action!r}")
-        v = min(max(v_cmd, -p.voltage_limit_v), p.voltage_limit_v)
-        self._voltage_v = v
-        x, xd, th, w = (float(q) for q in self.state)
-        h = p.dt_s / p.substeps
-        constraint: str | None = None
-        f = self._accel_voltage
-        check = self.constraints.check
-        has_constraints = self.constraints.cart_interval_m is not None or bool(self.constraints.tip_boxes)
-        lp = p.pole_length_m
-        for _ in range(p.substeps):
-            # classic RK4 on (x, xd, th, w) with pure floats (4 evaluations per substep)
-            a1, b1 = f(xd, th, w, v)
-            xd2, w2 = xd + 0.5 * h * a1, w + 0.5 * h * b1
-            a2, b2 = f(xd2, th + 0.5 * h * w, w2, v)
-            xd3, w3 = xd + 0.5 * h * a2, w + 0.5 * h * b2
-            a3, b3 = f(xd3, th + 0.5 * h * w2, w3, v)
-            xd4, w4 = xd + h * a3, w + h * b3
-            a4, b4 = f(xd4, th + h * w3, w4, v)
-            x += (h / 6.0) * (xd + 2.0 * xd2 + 2.0 * xd3 + xd4)
-            th += (h / 6.0) * (w + 2.0 * w2 + 2.0 * w3 + w4)
-            xd += (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-            w += (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-            if has_constraints and constraint is None:
-                constraint = check(x, x + lp * math.sin(th), lp * math.cos(th))
-        s = np.array([x, xd, th, w])
-        self.state = s
-        self.time_s += p.dt_s
-        terminated = bool(abs(s[0]) > p.track_limit_m)
+        x, xd, th, w, constraint, terminated = self.step_fast(v_cmd)
+        v = self._voltage_v
         info: dict[str, Any] = {
             "time_s": self.time_s,
             "voltage_v": v,
             "saturated": v != v_cmd,
-            "force_n": self.motor_force(v, float(s[1])),
+            "force_n": self.motor_force(v, xd),
             "constraint": constraint,
             "reason": "track" if terminated else None,
-            "tip": self._tip_of(s),
+            "tip": self._tip_of(self.state),
         }
-        return self.observation(), 0.0, terminated, False, info
+        return np.array([x, xd, th, w]), 0.0, terminated, False, info
+
+    def step_fast(self, volts: float) -> tuple[float, float, float, float, str | None, bool]:
+        """``step()`` without the arrays and the info dict, for lockstep loops that run it 10^5-10^6 times:
+        ``(x, xdot, theta wrapped, omega, constraint or None, terminated)`` with the same physics, bit for bit."""
+        p = self.params
+        v_cmd = float(volts)
+        if not math.isfinite(v_cmd):
+            raise PlantConfigError(f"non-finite action {volts!r}")
+        lim = p.voltage_limit_v
+        v = lim if v_cmd > lim else -lim if v_cmd < -lim else v_cmd
+        self._voltage_v = v
+        st = self.state
+        x, xd, th, w = float(st[0]), float(st[1]), float(st[2]), float(st[3])
+        h = p.dt_s / p.substeps
+        hh, h6 = 0.5 * h, h / 6.0
+        constraint: str | None = None
+        cons = self.constraints
+        interval = cons.cart_interval_m
+        boxes = cons.tip_boxes
+        has_constraints = interval is not None or bool(boxes)
+        lp = p.pole_length_m
+        a11, a22, mL, mLg, kv, kd_tot, c = self._k
+        kvv = kv * v
+        a1122 = a11 * a22
+        sin, cos = math.sin, math.cos
+        # classic RK4 on (x, xd, th, w), pure floats, 4 evaluations per substep; the acceleration of
+        # _accel_voltage() is written out in each stage (the same arithmetic, without the call overhead)
+        sn0, cs0 = sin(th), cos(th)
+        for _ in range(p.substeps):
+            a12 = mL * cs0
+            sn = sn0
+            r1 = kvv - kd_tot * xd + mL * w * w * sn
+            r2 = mLg * sn - c * w
+            det = a1122 - a12 * a12
+            a1, b1 = (a22 * r1 - a12 * r2) / det, (a11 * r2 - a12 * r1) / det
+            xd2, w2 = xd + hh * a1, w + hh * b1
+            sn, cs = sin(th + hh * w), cos(th + hh * w)
+            a12 = mL * cs
+            r1 = kvv - kd_tot * xd2 + mL * w2 * w2 * sn
+            r2 = mLg * sn - c * w2
+            det = a1122 - a12 * a12
+            a2, b2 = (a22 * r1 - a12 * r2) / det, (a11 * r2 - a12 * r1) / det
+            xd3, w3 = xd + hh * a2, w + hh * b2
+            sn, cs = sin(th + hh * w2), cos(th + hh * w2)
+            a12 = mL * cs
+            r1 = kvv - kd_tot * xd3 + mL * w3 * w3 * sn
+            r2 = mLg * sn - c * w3
+            det = a1122 - a12 * a12
+            a3, b3 = (a22 * r1 - a12 * r2) / det, (a11 * r2 - a12 * r1) / det
+            xd4, w4 = xd + h * a3, w + h * b3
+            sn, cs = sin(th + h * w3), cos(th + h * w3)
+            a12 = mL * cs
+            r1 = kvv - kd_tot * xd4 + mL * w4 * w4 * sn
+            r2 = mLg * sn - c * w4
+            det = a1122 - a12 * a12
+            a4, b4 = (a22 * r1 - a12 * r2) / det, (a11 * r2 - a12 * r1) / det
+            x += h6 * (xd + 2.0 * xd2 + 2.0 * xd3 + xd4)
+            th += h6 * (w + 2.0 * w2 + 2.0 * w3 + w4)
+            xd += h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            w += h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+            sn0, cs0 = sin(th), cos(th)
+            if has_constraints and constraint is None:
+                # Constraints.check() written out (the cart constraint wins when both are hit)
+                if interval is not None and not (interval[0] < x < interval[1]):
+                    constraint = "cart"
+                else:
+                    tx, ty = x + lp * sn0, lp * cs0
+                    for b in boxes:
+                        if b.x_min_m < tx < b.x_max_m and b.height_min_m < ty < b.height_max_m:
+                            constraint = "tip"
+                            break
+        self.state = np.array([x, xd, th, w])
+        self.time_s += p.dt_s
+        return x, xd, wrap_angle(th), w, constraint, abs(x) > p.track_limit_m
 
 
 # ---------------------------------------------------------------------- Table 3.1 calibration

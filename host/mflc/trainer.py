@@ -277,16 +277,15 @@ class D1Trainer:
             act, exps = self.fw.step_cart(self.tick, x, xd, th, w)
             self.tick += 1
             volts = act.volts * 0.01
-            o, _, term, _, info = self.plant.step(volts)
-            x, xd, th, w = float(o[0]), float(o[1]), float(o[2]), float(o[3])
+            x, xd, th, w, hit, term = self.plant.step_fast(volts)
             self.prog.sim_time_s += dt
             self.prog.ticks += 1
             if policy == cfg.eval_policy:
                 trace.append((self.prog.sim_time_s - t_start, x, th))
             # constraint encounters of the learned control: swing (1) and inverted (2) sections
-            if info.get("constraint") and act.section in (1, 2) and not in_violation:
+            if hit and act.section in (1, 2) and not in_violation:
                 violations += 1
-            in_violation = bool(info.get("constraint"))
+            in_violation = hit is not None
             if act.section == 1 and prev_section != 1:
                 t_start = self.prog.sim_time_s - dt  # the swing starts (after waiting / initialisation)
                 trace = []

@@ -127,3 +127,52 @@ def test_same_api_over_pipe_pty_and_tcp(link: str) -> None:
         fw.close()
         if proc is not None:
             proc.close()
+
+
+class _Loopback:
+    """A transport that records what the host writes and answers each HIL_CART with an ACT_CART (and, on
+    tick 3, garbage and a split frame first), to check the lockstep fast paths byte for byte."""
+
+    is_message_based = False
+
+    def __init__(self) -> None:
+        self.sent = bytearray()
+        self.rx = bytearray()
+        self.deframer = Deframer()
+
+    def write(self, data: bytes) -> None:
+        self.sent += data
+        for m in self.deframer.feed(data):
+            if isinstance(m, M.HilCartMsg):
+                reply = encode_frame(M.ExperienceMsg(tick=m.tick, table_id=0, state=2, action=1, next_state=2, next_action=3,
+                                                     events=0, raw=[1, 2])) if m.tick == 2 else b""
+                reply += encode_frame(M.ActCartMsg(tick=m.tick, volts=m.x // 10, section=1, flags=0))
+                if m.tick == 3:
+                    reply = b"\x13\x37" + reply  # garbage before the frame: resynchronised
+                self.rx += reply
+
+    def read(self, timeout: float) -> bytes:
+        # hand the bytes out in two pieces so that frames arrive split across reads
+        n = max(1, len(self.rx) // 2)
+        data, self.rx = bytes(self.rx[:n]), self.rx[n:]
+        return data
+
+    def close(self) -> None:
+        pass
+
+
+def test_lockstep_cart_fast_path_sends_the_codec_frames_and_decodes_split_replies() -> None:
+    lb = _Loopback()
+    fw = FirmwareClient(lb)  # type: ignore[arg-type]
+    want = bytearray()
+    for tick, (x, xd, th, w) in enumerate([(0.1, -0.2, 3.1, 0.5), (-5.0, 40.0, -3.2, -50.0), (0.0, 0.0, 0.0, 0.0),
+                                           (0.33333, 0.0, 1e-5, -1e-5), (1.0, 1.0, 1.0, 1.0)]):
+        act, exps = fw.step_cart(tick, x, xd, th, w)
+        msg = M.HilCartMsg(tick=tick, x=max(-32768, min(32767, round(x * 1e4))),
+                           xdot=max(-32768, min(32767, round(xd * 1e3))), theta=round(th * 1e4),
+                           omega=max(-32768, min(32767, round(w * 1e3))))
+        want += encode_frame(msg)
+        assert act.tick == tick and act.volts == msg.x // 10
+        assert [e.state for e in exps] == ([2] if tick == 2 else [])
+    assert bytes(lb.sent) == b"\x00" + bytes(want)  # the opening delimiter, then exactly the codec's frames
+    assert fw._rx.resyncs == 1 and not fw._rx.errors

@@ -66,6 +66,45 @@ def test_crc_check_value() -> None:
     assert crc16(b"123456789") == 0x6F91
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=600), st.integers(0, 0xFFFF))
+def test_fast_crc_equals_the_bitwise_reference(data: bytes, init: int) -> None:
+    from mflc.protocol.framing import crc16_bitwise
+
+    assert crc16(data, init) == crc16_bitwise(data, init)
+
+
+def _cobs_encode_bytewise(raw: bytes) -> bytes:
+    """COBS by the textbook byte loop (the encoder the project had before the split-based one)."""
+    out = bytearray([0])
+    code_at, code = 0, 1
+    for b in raw:
+        if b == 0:
+            out[code_at] = code
+            code_at, code = len(out), 1
+            out.append(0)
+        else:
+            out.append(b)
+            code += 1
+            if code == 0xFF:
+                out[code_at] = code
+                code_at, code = len(out), 1
+                out.append(0)
+    out[code_at] = code
+    return bytes(out)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(st.just(b"\x00"), st.binary(min_size=1, max_size=600).map(lambda b: b.replace(b"\x00", b"\x01"))),
+                max_size=6).map(b"".join))
+def test_cobs_encoder_matches_the_bytewise_loop_and_round_trips(raw: bytes) -> None:
+    from mflc.protocol.framing import cobs_decode, cobs_encode
+
+    enc = cobs_encode(raw)
+    assert enc == _cobs_encode_bytewise(raw)
+    assert b"\x00" not in enc and cobs_decode(enc) == raw
+
+
 def test_generated_files_are_current() -> None:
     for tool in ("tools/protogen.py", "tools/gen_vectors.py"):
         r = subprocess.run([sys.executable, tool, "--check"], cwd=ROOT, capture_output=True, text=True)

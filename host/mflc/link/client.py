@@ -24,7 +24,7 @@ import numpy as np
 from mflc.errors import LinkError, LinkTimeoutError, ProtocolError, TableError, VersionMismatchError
 from mflc.link.transport import Transport, open_transport
 from mflc.protocol import messages as M
-from mflc.protocol.framing import Deframer, encode_frame
+from mflc.protocol.framing import Deframer, cobs_encode, crc16, encode_frame
 
 ERROR_NAMES = {e.value: e.name for e in M.Error}
 
@@ -354,15 +354,22 @@ class FirmwareClient:
 
     # -------------------------------------------------------------------------------- lockstep
 
-    _CART = struct.Struct("<Hhhhh")
+    _CART_RAW = struct.Struct("<B" + M.HilCartMsg._FMT.format.lstrip("<"))
 
     def step_cart(self, tick: int, x: float, xdot: float, theta: float, omega: float,
                   timeout: float | None = None) -> tuple[M.ActCartMsg, list[M.ExperienceMsg]]:
         """One lockstep tick of the cart-pendulum: sends HIL_CART, returns the ACT_CART for that tick and the
         experience records emitted during it (pending buffered messages, e.g. Q updates, go first)."""
-        msg = M.HilCartMsg(tick=tick & 0xFFFF, x=_sat16(x * 1e4), xdot=_sat16(xdot * 1e3), theta=_sat16(theta * 1e4),
-                           omega=_sat16(omega * 1e3))
-        self.send(msg)
+        fields = (tick & 0xFFFF, _sat16(x * 1e4), _sat16(xdot * 1e3), _sat16(theta * 1e4), _sat16(omega * 1e3))
+        if self.t.is_message_based:
+            self.send(M.HilCartMsg(*fields))
+        else:
+            # the frame encode_frame(HilCartMsg(...)) makes, written out: this runs once per 10 ms tick
+            raw = self._CART_RAW.pack(M.HilCartMsg.ID, *fields)
+            crc = crc16(raw + bytes((M.HilCartMsg.CRC_EXTRA,)))
+            self._out += cobs_encode(raw + crc.to_bytes(2, "little"))
+            self._out.append(0)
+            self.flush()
         want = tick & 0xFFFF
         exps: list[M.ExperienceMsg] = []
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)

@@ -6,6 +6,7 @@ one more byte, the message's ``CRC_EXTRA`` (protocol/PROTOCOL.md). Mirrors firmw
 
 from __future__ import annotations
 
+import binascii
 from collections import Counter
 from collections.abc import Iterator
 
@@ -16,8 +17,13 @@ MAX_RAW = 1 + MAX_PAYLOAD + 2
 MAX_ENCODED = MAX_RAW + MAX_RAW // 254 + 2
 
 
-def crc16(data: bytes, crc: int = 0xFFFF) -> int:
-    """CRC-16/MCRF4XX accumulate (check value of b"123456789" is 0x6F91)."""
+#: Bit reversal of every byte value, and of every 16-bit value.
+_REV8 = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
+_REV16 = [(_REV8[v & 0xFF] << 8) | _REV8[v >> 8] for v in range(65536)]
+
+
+def crc16_bitwise(data: bytes, crc: int = 0xFFFF) -> int:
+    """CRC-16/MCRF4XX accumulate, byte by byte as frame.c does it (the reference for ``crc16``)."""
     for b in data:
         tmp = (b ^ crc) & 0xFF
         tmp = (tmp ^ (tmp << 4)) & 0xFF
@@ -25,23 +31,27 @@ def crc16(data: bytes, crc: int = 0xFFFF) -> int:
     return crc
 
 
+def crc16(data: bytes, crc: int = 0xFFFF) -> int:
+    """CRC-16/MCRF4XX accumulate (check value of b"123456789" is 0x6F91).
+
+    MCRF4XX is the bit-reflected form of the CCITT polynomial 0x1021 without a final XOR, so it equals
+    the non-reflected CRC (``binascii.crc_hqx``, in C) of the bit-reversed bytes, bit-reversed back:
+    about 15x faster than the Python loop of ``crc16_bitwise``, which the tests compare it with.
+    """
+    return _REV16[binascii.crc_hqx(bytes(data).translate(_REV8), _REV16[crc])]
+
+
 def cobs_encode(raw: bytes) -> bytes:
     """COBS-encodes raw (no delimiter appended)."""
-    out = bytearray([0])
-    code_at, code = 0, 1
-    for b in raw:
-        if b == 0:
-            out[code_at] = code
-            code_at, code = len(out), 1
-            out.append(0)
-        else:
-            out.append(b)
-            code += 1
-            if code == 0xFF:
-                out[code_at] = code
-                code_at, code = len(out), 1
-                out.append(0)
-    out[code_at] = code
+    out = bytearray()
+    for run in bytes(raw).split(b"\x00"):
+        # a run of non-zero bytes between zeros: full 254-byte blocks (code 0xFF, no implied zero) then the rest
+        while len(run) >= 0xFE:
+            out.append(0xFF)
+            out += run[:0xFE]
+            run = run[0xFE:]
+        out.append(len(run) + 1)
+        out += run
     return bytes(out)
 
 
@@ -90,7 +100,7 @@ def encode_frame(msg: Message) -> bytes:
     if len(payload) > MAX_PAYLOAD:
         raise EncodeError(f"{msg.NAME}: payload {len(payload)} B > {MAX_PAYLOAD}")
     raw = bytes([msg.ID]) + payload
-    crc = crc16(bytes([msg.CRC_EXTRA]), crc16(raw))
+    crc = crc16(raw + bytes([msg.CRC_EXTRA]))
     return cobs_encode(raw + crc.to_bytes(2, "little")) + b"\x00"
 
 
@@ -102,7 +112,7 @@ def decode_frame(enc: bytes) -> Message:
     cls = MESSAGES.get(raw[0])
     if cls is None:
         raise DecodeError(f"unknown message id {raw[0]}", "unknown_msg")
-    crc = crc16(bytes([cls.CRC_EXTRA]), crc16(raw[:-2]))
+    crc = crc16(raw[:-2] + bytes([cls.CRC_EXTRA]))
     got = int.from_bytes(raw[-2:], "little")
     if crc != got:
         raise DecodeError(f"{cls.NAME}: CRC 0x{got:04X} != 0x{crc:04X} (corrupt, or peer built from another schema)",
@@ -127,6 +137,12 @@ class Deframer:
 
     def feed_results(self, data: bytes) -> Iterator[Message | DecodeError]:
         """Feeds bytes; yields each decoded message or the DecodeError of each dropped frame."""
+        if not self._buf and not self._overflow and data[-1:] == b"\x00" and len(data) <= 4096:
+            # the common case on a quiet link: whole frames only, nothing pending (the slow path gives the same)
+            for frame in bytes(data).split(b"\x00")[:-1]:
+                if frame:
+                    yield self._decode_one(frame)
+            return
         start = 0
         while True:
             z = data.find(b"\x00", start)
@@ -144,26 +160,32 @@ class Deframer:
             self._overflow = False
             if over:
                 err = DecodeError(f"frame longer than {MAX_ENCODED} B dropped", "oversize")
-            elif not frame:
-                continue
-            else:
-                try:
-                    msg = decode_frame(frame)
-                except DecodeError as e:
-                    err = e
-                    rec = resync_decode(frame) if len(frame) > 3 else None
-                    if rec is not None:
-                        self.resyncs += 1
-                        self.frames_ok += 1
-                        yield rec
-                        continue
-                else:
+                self.errors[err.code] += 1
+                self.last_error = err
+                yield err
+            elif frame:
+                yield self._decode_one(frame)
+
+    def _decode_one(self, frame: bytes) -> Message | DecodeError:
+        """One delimited frame: the message (resynchronised if garbage preceded it) or the counted error."""
+        if len(frame) > MAX_ENCODED:
+            err = DecodeError(f"frame longer than {MAX_ENCODED} B dropped", "oversize")
+        else:
+            try:
+                msg = decode_frame(frame)
+            except DecodeError as e:
+                err = e
+                rec = resync_decode(frame) if len(frame) > 3 else None
+                if rec is not None:
+                    self.resyncs += 1
                     self.frames_ok += 1
-                    yield msg
-                    continue
-            self.errors[err.code] += 1
-            self.last_error = err
-            yield err
+                    return rec
+            else:
+                self.frames_ok += 1
+                return msg
+        self.errors[err.code] += 1
+        self.last_error = err
+        return err
 
     def feed(self, data: bytes) -> Iterator[Message]:
         """Feeds bytes; yields decoded messages only (errors are counted)."""
