@@ -110,7 +110,7 @@ class FirmwareClient:
             data = self.t.read(timeout)
             if not data:
                 return False
-            msgs = list(self._rx.feed(data))
+            msgs = self._rx.feed_list(data)
         for m in msgs:
             if isinstance(m, M.TextMsg):
                 self.texts.append(m)
@@ -360,7 +360,10 @@ class FirmwareClient:
                   timeout: float | None = None) -> tuple[M.ActCartMsg, list[M.ExperienceMsg]]:
         """One lockstep tick of the cart-pendulum: sends HIL_CART, returns the ACT_CART for that tick and the
         experience records emitted during it (pending buffered messages, e.g. Q updates, go first)."""
-        fields = (tick & 0xFFFF, _sat16(x * 1e4), _sat16(xdot * 1e3), _sat16(theta * 1e4), _sat16(omega * 1e3))
+        qx, qxd, qth, qw = round(x * 1e4), round(xdot * 1e3), round(theta * 1e4), round(omega * 1e3)
+        if not (-32768 <= qx <= 32767 and -32768 <= qxd <= 32767 and -32768 <= qth <= 32767 and -32768 <= qw <= 32767):
+            qx, qxd, qth, qw = _sat16(qx), _sat16(qxd), _sat16(qth), _sat16(qw)
+        fields = (tick & 0xFFFF, qx, qxd, qth, qw)
         if self.t.is_message_based:
             self.send(M.HilCartMsg(*fields))
         else:

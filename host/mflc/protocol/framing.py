@@ -187,6 +187,18 @@ class Deframer:
         self.last_error = err
         return err
 
+    def feed_list(self, data: bytes) -> list[Message]:
+        """``list(feed(data))``, without the generators in the common case of whole frames on a quiet link."""
+        if not self._buf and not self._overflow and data[-1:] == b"\x00" and len(data) <= 4096:
+            out = []
+            for frame in bytes(data).split(b"\x00")[:-1]:
+                if frame:
+                    r = self._decode_one(frame)
+                    if not isinstance(r, DecodeError):
+                        out.append(r)
+            return out
+        return list(self.feed(data))
+
     def feed(self, data: bytes) -> Iterator[Message]:
         """Feeds bytes; yields decoded messages only (errors are counted)."""
         for r in self.feed_results(data):
