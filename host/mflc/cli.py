@@ -175,6 +175,13 @@ def _plots(cfg: Any, tr: Any, summary: dict[str, Any], run_dir: Path) -> None:
                          f"{cfg.name}: knowledge before / after")
     plots.cart_movement(tr.cart_trace, run_dir / "cart_movement.png", f"{cfg.name}: successful greedy swing-up",
                         cfg.cart_interval_m)
+    first_greedy = next((t["k"] for t in tr.prog.trials if t["policy"] == cfg.eval_policy), None)
+    (run_dir / "areas.json").write_text(json.dumps({"constraint_points": tr.prog.constraint_points,
+                                                    "capture_points": tr.prog.capture_points,
+                                                    "first_greedy_trial": first_greedy}))
+    plots.areas(tr.prog.constraint_points, tr.prog.capture_points, run_dir / "areas.png",
+                f"{cfg.name}: success and constraint areas", cfg.pole_length_m, cfg.cart_interval_m,
+                cfg.tip_boxes, first_greedy)
 
 
 def cmd_train(a: argparse.Namespace) -> int:

@@ -1,5 +1,6 @@
 """Plots in the manner of the seed's figures: success-rate curves (fig. 2.16, 2.18, 2.21), knowledge before and
-after as heat maps (fig. 2.17, 2.20, 2.22), cart movement of a successful swing-up (fig. 2.19, 2.24)."""
+after as heat maps (fig. 2.17, 2.20, 2.22), cart movement of a successful swing-up (fig. 2.19, 2.24), success and
+constraint areas (fig. 2.23)."""
 
 from __future__ import annotations
 
@@ -75,6 +76,52 @@ def cart_movement(trace: Sequence[tuple[float, float, float]], path: Path, title
     ax.set_xlabel("time [s]")
     ax.set_ylabel("x [m]")
     ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def areas(constraint_points: Sequence[Sequence[float]], capture_points: Sequence[Sequence[float]], path: Path,
+          title: str, pole_length_m: float, cart_interval_m: tuple[float, float] | None = None,
+          tip_boxes: Sequence[Sequence[float]] = (), learning_trials: int | None = None) -> Path:
+    """Success area and constraint area (fig. 2.23), in the vertical plane of the rig: the pole tip where the
+    swing section handed over to the inverted section (captures) and where the learned control met a constraint
+    (tip areas: the tip; cart limits: the cart, on the rail line); the constraint areas drawn as given.
+    Filled markers: the greedy phase (trials from ``learning_trials`` on); hollow: the learning phase."""
+    plt = _plt()
+    from matplotlib.patches import Rectangle
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=110)
+    for x0, x1, y0, y1 in tip_boxes:
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="tab:red", alpha=0.15, lw=0))
+    if cart_interval_m is not None:
+        for xc in cart_interval_m:
+            ax.axvline(xc, color="tab:red", alpha=0.4, lw=1.5)
+    split = learning_trials if learning_trials is not None else 10**9
+
+    def tip(x: float, th: float) -> tuple[float, float]:
+        return x + pole_length_m * float(np.sin(th)), pole_length_m * float(np.cos(th))
+
+    for phase, filled in (("learning", False), ("greedy", True)):
+        pts = [tip(p[0], p[1]) for p in capture_points if (p[2] >= split) == filled]
+        if pts:
+            a = np.array(pts)
+            ax.scatter(a[:, 0], a[:, 1], s=10, marker="o", label=f"capture ({phase})",
+                       facecolors="tab:green" if filled else "none", edgecolors="tab:green", lw=0.6)
+        for kind, label in ((1, "tip in a constraint area"), (0, "cart at a limit")):
+            sel = [p for p in constraint_points if int(p[0]) == kind and (p[3] >= split) == filled]
+            if not sel:
+                continue
+            a = np.array([tip(p[1], p[2]) if kind == 1 else (p[1], 0.0) for p in sel])
+            ax.scatter(a[:, 0], a[:, 1], s=14, marker="x" if kind == 1 else "|", color="tab:red" if filled else "tab:orange",
+                       lw=0.8, label=f"{label} ({phase})")
+    ax.axhline(0.0, color="k", lw=0.5)
+    ax.set_xlabel("horizontal position [m]")
+    ax.set_ylabel("tip height above the pivot [m]")
+    ax.set_ylim(-1.1 * pole_length_m, max(1.5 * pole_length_m, *(b[3] for b in tip_boxes)) if tip_boxes else 1.5 * pole_length_m)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=6, loc="lower right")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

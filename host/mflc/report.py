@@ -77,7 +77,7 @@ def write_report(runs: Path, out: Path) -> Path:
         rel = lambda n: Path(d, n).resolve().relative_to(out.parent.resolve()) if Path(d, n).resolve().is_relative_to(out.parent.resolve()) else Path(d, n)  # noqa: E731
         lines += [f"### {s['experiment']} ({s['firmware']})", "",
                   f"![success rate]({rel('success_rate.png')}) ![knowledge]({rel('knowledge.png')}) "
-                  f"![cart movement]({rel('cart_movement.png')})", ""]
+                  f"![cart movement]({rel('cart_movement.png')}) ![areas]({rel('areas.png')})", ""]
     names = sorted({s["experiment"] for s in res})
     lines += ["## Classical baseline: energy-based swing-up (Astrom-Furuta) with the same capture", "",
               "| experiment | swung up | swing-up time | constraint hits | max |x| |", "|---|---|---|---|---|"]

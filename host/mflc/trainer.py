@@ -86,6 +86,14 @@ class Progress:
     operator_resets: int = 0
     watchdog_ends: int = 0
     trials: list[dict[str, Any]] = field(default_factory=list)
+    #: where the learned control met a constraint, [kind (0 cart, 1 tip), x, theta, trial] (fig. 2.23)
+    constraint_points: list[list[float]] = field(default_factory=list)
+    #: where the swing section handed over to the inverted section, [x, theta, trial] (fig. 2.23)
+    capture_points: list[list[float]] = field(default_factory=list)
+
+
+#: at most this many points of each kind are kept for the areas plot (a 5000 s run has a few hundred)
+MAX_AREA_POINTS = 5000
 
 
 class Stop(MflcError):
@@ -285,7 +293,11 @@ class D1Trainer:
             # constraint encounters of the learned control: swing (1) and inverted (2) sections
             if hit and act.section in (1, 2) and not in_violation:
                 violations += 1
+                if len(self.prog.constraint_points) < MAX_AREA_POINTS:
+                    self.prog.constraint_points.append([0 if hit == "cart" else 1, round(x, 4), round(th, 4), k])
             in_violation = hit is not None
+            if act.section == 2 and prev_section == 1 and len(self.prog.capture_points) < MAX_AREA_POINTS:
+                self.prog.capture_points.append([round(x, 4), round(th, 4), k])
             if act.section == 1 and prev_section != 1:
                 t_start = self.prog.sim_time_s - dt  # the swing starts (after waiting / initialisation)
                 trace = []

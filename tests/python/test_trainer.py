@@ -31,8 +31,16 @@ def test_short_p8m8_run_learns_and_writes_results(tmp_path: Path, native_fw: Pat
     assert summary["trials"] == 25
     assert summary["success_rate_learning"] > 0.2, summary  # the constructed knowledge already swings up
     for f in ("results.json", "knowledge.npz", "firmware_table.npy", "success_rate.png", "knowledge.png",
-              "cart_movement.png", "trials.json"):
+              "cart_movement.png", "areas.png", "areas.json", "trials.json"):
         assert (run / f).exists(), f
+    # fig. 2.23's points: one per constraint encounter the trials counted, at the cart limits of P8M8 (+-0.8 m,
+    # the state at the end of the 10 ms step that met it), and a capture for every success
+    trials = json.loads((run / "trials.json").read_text())
+    areas = json.loads((run / "areas.json").read_text())
+    assert len(areas["constraint_points"]) == sum(t["violations"] for t in trials)
+    assert all(kind == 0 and 0.75 < abs(x) < 1.0 for kind, x, _, _ in areas["constraint_points"])
+    assert len(areas["capture_points"]) >= sum(t["success"] for t in trials) > 0
+    assert all(abs(th) < 0.6 for _, th, _ in areas["capture_points"])  # captured near upright
     # the firmware's table read back equals the host's knowledge quantised (every update reached it)
     from mflc.learning.rules import quantise
 
