@@ -115,6 +115,10 @@ static int d1_configure(app_t *a)
     k.cart_on = lo < hi;
     k.cart_min = app_from_raw(lo, 1000);
     k.cart_max = app_from_raw(hi, 1000);
+    unpack(P(D1_TARGET_RANGE), &lo, &hi);
+    k.target_on = lo < hi;
+    k.target_min = app_from_raw(lo, 1000);
+    k.target_max = app_from_raw(hi, 1000);
     static const uint16_t box_ids[D1_MAX_BOXES][2] = {{MFLC_PARAM_D1_TIP1_X, MFLC_PARAM_D1_TIP1_Y},
                                                       {MFLC_PARAM_D1_TIP2_X, MFLC_PARAM_D1_TIP2_Y}};
     for (unsigned i = 0; i < D1_MAX_BOXES; i++) {

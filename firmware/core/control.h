@@ -122,6 +122,8 @@ typedef struct {
     q16_t learn_min, learn_max;                      /* learning range [m], closed */
     bool cart_on;                                    /* cart interval (open) in force */
     q16_t cart_min, cart_max;                        /* [m] */
+    bool target_on;                                  /* substitute-target guard: clip x_T into [target_min, target_max] */
+    q16_t target_min, target_max;                    /* [m] */
     uint8_t n_boxes;                                 /* tip areas in force (0..D1_MAX_BOXES) */
     d1_box_t box[D1_MAX_BOXES];
     q16_t pole_length;                               /* tip = (x + l sin theta, l cos theta) [m] */

@@ -169,6 +169,19 @@ static q16_t d1_dx(const d1_ctrl_t *c, uint32_t a)
     return q16_sat32((int64_t)ax->min + q16_div_round64(span, d));
 }
 
+/* The substitute target of action a from cart position x (eq. 2.1), clipped into the guard interval when one is
+ * set (d1.py guard_target): a target beyond a constraint is never commanded. */
+static q16_t d1_target(const d1_ctrl_t *c, q16_t x, uint32_t a)
+{
+    q16_t xt = q16_add(x, d1_dx(c, a));
+    const d1_config_t *k = &c->cfg;
+    if (k->target_on) {
+        if (xt < k->target_min) xt = k->target_min;
+        if (xt > k->target_max) xt = k->target_max;
+    }
+    return xt;
+}
+
 static void trial_start(d1_ctrl_t *c, const d1_sensors_t *s, d1_select_fn select, void *ctx, d1_tick_t *out)
 {
     c->trial++;
@@ -177,7 +190,7 @@ static void trial_start(d1_ctrl_t *c, const d1_sensors_t *s, d1_select_fn select
     uint32_t a = select != NULL ? select(ctx, c->state) : c->n_actions / 2u;
     if (a >= c->n_actions) a = c->n_actions / 2u;
     c->action = (uint16_t)a;
-    c->x_target = q16_add(s->x, d1_dx(c, a));
+    c->x_target = d1_target(c, s->x, a);
     c->renewals = 1u;
     c->since = 0u;
     c->trial_ticks = 0u;
@@ -286,7 +299,7 @@ static void swing_tick(d1_ctrl_t *c, const d1_sensors_t *s, d1_select_fn select,
         c->over_speed = false;
         c->state = s_next;
         c->action = (uint16_t)a;
-        c->x_target = q16_add(s->x, d1_dx(c, a));
+        c->x_target = d1_target(c, s->x, a);
         c->since = 0u;
         out->flags |= D1_TICK_DECISION;
     }

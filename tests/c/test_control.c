@@ -304,6 +304,50 @@ static void test_d1_state_machine(void)
 }
 
 /* Episodes mode, hold failures, over speed, the time limit and aborts. */
+/* The substitute-target guard: x_T = x + dx clipped into [target_min, target_max] at the trial's first decision
+ * and at every renewal, reported as such in the records; off, x_T may lie beyond the cart interval. */
+static void test_d1_target_guard(void)
+{
+    d1_config_t k = d1_cfg();
+    k.n_boxes = 0;
+    k.learn_min = Q16_INT(-2);
+    k.learn_max = Q16_INT(2);
+    k.cart_min = Q16_INT(-2);
+    k.cart_max = Q16_INT(2);
+    k.target_on = true;
+    k.target_min = Q16_MILLI(-300);
+    k.target_max = Q16_MILLI(250);
+    d1_ctrl_t c;
+    CHECK_EQ(d1_init(&c, &k), MFLC_OK);
+    sel_ctx_t sc = {0, 0, 8}; /* always dx = +0.2 */
+    d1_tick_t t;
+    q16_t u = 0;
+    d1_sensors_t s = hanging(Q16_MILLI(100), Q16_PI, 0);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.flags, D1_TICK_DECISION | D1_TICK_TRIAL_START);
+    CHECK_EQ(c.x_target, Q16_MILLI(250));          /* 0.1 + 0.2 = 0.3, clipped to 0.25 */
+    CHECK_EQ(u, d1_swing_pd(&k, Q16_MILLI(250), Q16_MILLI(100), 0));
+    s = hanging(Q16_MILLI(40), Q16_PI, 0);          /* the next decision (max interval) from x = 0.04: 0.24 */
+    for (int i = 1; i < 150; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.flags, D1_TICK_DECISION);
+    CHECK_EQ(t.rec[0].x_target, Q16_MILLI(250));   /* the closed decision's clipped target */
+    CHECK_EQ(c.x_target, Q16_MILLI(40) + Q16_MILLI(200)); /* inside: unchanged */
+    sc.action = 0;                                  /* dx = -0.2 from x = -0.2: -0.4, clipped to -0.3 */
+    s = hanging(Q16_MILLI(-200), Q16_PI, 0);
+    for (int i = 1; i < 150; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.flags, D1_TICK_DECISION);
+    CHECK_EQ(c.x_target, Q16_MILLI(-300));
+
+    k.target_on = false;                            /* off: the bare eq. 2.1 target */
+    CHECK_EQ(d1_init(&c, &k), MFLC_OK);
+    sc.action = 8;
+    s = hanging(Q16_MILLI(700), Q16_PI, 0);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(c.x_target, Q16_MILLI(900));
+}
+
 static void test_d1_episodes_and_failures(void)
 {
     d1_config_t k = d1_cfg();
@@ -552,6 +596,7 @@ int main(void)
     RUN_TEST(test_d1_laws);
     RUN_TEST(test_d1_predicates);
     RUN_TEST(test_d1_state_machine);
+    RUN_TEST(test_d1_target_guard);
     RUN_TEST(test_d1_episodes_and_failures);
     RUN_TEST(test_d2_lean_budget);
     RUN_TEST(test_d2_drone);

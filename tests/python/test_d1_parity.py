@@ -350,6 +350,30 @@ def test_d1_shadow_parity_tip_boxes_and_park():
 
 
 @pytest.mark.native
+def test_d1_shadow_parity_with_target_guard(p8m8):
+    """P8M8 with a substitute-target guard [-0.5, 0.45] m (d1_target_range): the constructed knowledge pumps
+    with dx = +-0.2 from wherever the cart is, so targets beyond the guard occur and are clipped, identically."""
+    cfg = dataclasses.replace(p8m8, target_interval_m=(-0.5, 0.45))
+    assert firmware_params(cfg)["d1_target_range"] != 0
+    table = knowledge(cfg, "constructed")
+    shadow = ShadowPlant(cfg, table)
+    try:
+        ref, trials = run_reference(cfg, rules.dequantise(table, 12), 2, shadow)
+    finally:
+        if shadow.fwc is not None:
+            shadow.fwc.close()
+    fwc = shadow.fwc
+    assert fwc is not None and all(done for _, done in trials)
+    i = first_mismatch(ref.sections, fwc.rec.sections)
+    assert i is None, f"section mismatch at tick {i}: reference {ref.sections[i:i + 3]}, firmware {fwc.rec.sections[i:i + 3]}"
+    assert ref.decisions == fwc.decisions()
+    check_outcomes(trials, fwc.records)
+    targets = [r.raw[8] / 1e4 for r in fwc.records]
+    assert all(-0.5 - 1e-4 <= t <= 0.45 + 1e-4 for t in targets), targets
+    assert any(abs(t - 0.45) < 1e-4 or abs(t + 0.5) < 1e-4 for t in targets), targets  # some were clipped
+
+
+@pytest.mark.native
 @pytest.mark.parametrize("kind", ["constructed", "learned"])
 def test_d1_shadow_parity(p8m8, kind):
     """Same observations: identical sections and decisions tick by tick, commands within TOL_V."""

@@ -114,6 +114,29 @@ def test_loader_rejects_broken_files(tmp_path):
         load_d1(tmp_path / "nope.toml")
 
 
+def test_target_guard_interval(tmp_path):
+    good = (EXP / "d1_subject2_p8m8.toml").read_text()
+    line = next(ln for ln in good.splitlines() if ln.startswith("target_guard_margin_m"))
+    # a margin shrinks the cart interval (-0.8, 0.8); an explicit interval wins over it
+    c = load_d1(_write(tmp_path, good.replace(line, "target_guard_margin_m = 0.1")))
+    assert d1.target_interval(c) == pytest.approx((-0.7, 0.7))
+    assert d1.guard_target(c, 0.95) == pytest.approx(0.7) and d1.guard_target(c, 0.3) == 0.3
+    c = load_d1(_write(tmp_path, good.replace(line, "target_guard_margin_m = 0.1\ntarget_interval_m = [-0.5, 0.2]")))
+    assert d1.target_interval(c) == (-0.5, 0.2) and d1.guard_target(c, -0.9) == -0.5
+    from mflc.learning.d1_params import firmware_params, unpack_pair
+
+    assert unpack_pair(firmware_params(c)["d1_target_range"]) == (-500, 200)
+    off = load_d1(_write(tmp_path, good.replace(line, "target_guard_margin_m = 0.0")))
+    assert d1.target_interval(off) is None and firmware_params(off)["d1_target_range"] == 0
+    assert d1.guard_target(off, 0.95) == 0.95
+    with pytest.raises(ConfigError, match=r"target_guard_margin_m: 0.8 m leaves no target"):
+        load_d1(_write(tmp_path, good.replace(line, "target_guard_margin_m = 0.8")))
+    with pytest.raises(ConfigError, match=r"constraints\.target_interval_m"):
+        load_d1(_write(tmp_path, good.replace(line, line + "\ntarget_interval_m = [0.3, 0.1]")))
+    with pytest.raises(ConfigError, match=r"target interval: 0.0005"):
+        firmware_params(load_d1(_write(tmp_path, good.replace(line, line + "\ntarget_interval_m = [-0.3, 0.0005]"))))
+
+
 def test_short_learning_run_improves_p8m8():
     """P8M8, constructed knowledge: roulette for 120 trials, then greedy; the greedy phase must beat the start."""
     research = _research()

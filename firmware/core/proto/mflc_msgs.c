@@ -91,6 +91,7 @@ const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT] = {
     {65u, MFLC_PARAM_Q16, 1u, 66, 655360000, 1310720, "d2l_v_step"},
     {66u, MFLC_PARAM_Q16, 0u, -655360000, 655360000, -45875200, "d2l_kp"},
     {67u, MFLC_PARAM_Q16, 0u, -655360000, 655360000, -917504, "d2l_kd"},
+    {70u, MFLC_PARAM_I32, 0u, INT32_MIN, 2147483647, 0, "d1_target_range"},
     {80u, MFLC_PARAM_Q16, 1u, -6553600, 6553600, -655360, "d2d_x_min"},
     {81u, MFLC_PARAM_Q16, 1u, -6553600, 6553600, 655360, "d2d_x_max"},
     {82u, MFLC_PARAM_Q16, 1u, 66, 6553600, 131072, "d2d_x_step"},

@@ -129,6 +129,8 @@ class D1Config:
     init_time_limit_s: float
     initial_state: tuple[float, float, float, float]
     plant_overrides: dict[str, Any] = field(default_factory=dict)
+    #: x_T is clipped into this interval at every decision (overrides target_guard_margin_m); None = see target_interval()
+    target_interval_m: tuple[float, float] | None = None
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -229,14 +231,25 @@ def out_of_learning_range(cfg: D1Config, x: float) -> bool:
     return not lo <= x <= hi
 
 
-def guard_target(cfg: D1Config, x_target: float) -> float:
-    """d1_guard_target: clip the substitute target inside the cart interval by target_guard_margin_m (0 = off)."""
+def target_interval(cfg: D1Config) -> tuple[float, float] | None:
+    """The interval the substitute target is clipped into (firmware parameter ``d1_target_range``):
+    ``target_interval_m`` when the file gives one, else the cart interval shrunk by ``target_guard_margin_m``
+    when that is > 0, else None (no clip: pure seed learning)."""
+    if cfg.target_interval_m is not None:
+        return cfg.target_interval_m
     m = cfg.target_guard_margin_m
     if m <= 0.0 or cfg.cart_interval_m is None:
-        return x_target
+        return None
     lo, hi = cfg.cart_interval_m
-    lo += m
-    hi -= m
+    return lo + m, hi - m
+
+
+def guard_target(cfg: D1Config, x_target: float) -> float:
+    """d1_target's guard: clip the substitute target into target_interval(cfg) (identity when there is none)."""
+    iv = target_interval(cfg)
+    if iv is None:
+        return x_target
+    lo, hi = iv
     return lo if x_target < lo else (hi if x_target > hi else x_target)
 
 

@@ -1,5 +1,5 @@
 """Firmware parameters of a D1 experiment: maps a loaded :class:`~mflc.learning.d1.D1Config` to the typed
-parameters of protocol/schema.toml (ids 20..59, plus the global ``v_limit`` and ``roulette_floor``), so that
+parameters of protocol/schema.toml (ids 20..59 and 70, plus the global ``v_limit`` and ``roulette_floor``), so that
 the firmware's control function (firmware/core/control_d1.c, the fixed-point twin of d1.py) runs the
 experiment exactly as the float reference does::
 
@@ -11,9 +11,10 @@ Conversions (the firmware counts time in 100 Hz ticks):
 * "packed" parameters carry two int16 values, ``raw = (lo & 0xFFFF) | (hi << 16)`` as a signed int32:
   ``d1_capture`` (mrad, mrad/s), ``d1_angles`` (over-speed, fall: mrad), ``d1_park`` (park swing amplitude
   mrad, w0 mrad/s), ``d1_done_cart`` (mm, mm/s), ``d1_done_pole`` (mrad, mrad/s),
-  ``d1_renew_ticks`` (ticks), ``d1_learn_range`` / ``d1_cart_range`` / ``d1_tip{1,2}_{x,y}`` (mm);
+  ``d1_renew_ticks`` (ticks), ``d1_learn_range`` / ``d1_cart_range`` / ``d1_target_range`` / ``d1_tip{1,2}_{x,y}``
+  (mm);
   a value that is not a whole number of those units raises ConfigError (the firmware could not mirror it);
-* an absent cart interval or tip box is ``lo >= hi`` (packed 0);
+* an absent cart interval, tip box or target guard is ``lo >= hi`` (packed 0);
 * ``d1_renewal_limit``: the file's downward_renewal_limit in continuous mode, 0 (none) in episodes mode
   (the reference passes no limit there);
 * ``roulette_floor``: the file's floor in table LSB (Q3.12: 0.01 -> 41). roulette_power must be 1 (the
@@ -25,7 +26,7 @@ from __future__ import annotations
 import math
 
 from ..errors import ConfigError
-from .d1 import D1Config
+from .d1 import D1Config, target_interval
 
 FIRMWARE_DT_S = 0.01
 TABLE_FRAC_BITS = 12
@@ -114,6 +115,8 @@ def firmware_params(cfg: D1Config) -> dict[str, float]:
                                        mm("cart_interval_m", cfg.cart_interval_m[1]))
     else:
         p["d1_cart_range"] = 0
+    guard = target_interval(cfg)
+    p["d1_target_range"] = 0 if guard is None else pack_pair(mm("target interval", guard[0]), mm("target interval", guard[1]))
     for i in range(2):
         if i < len(cfg.tip_boxes):
             x0, x1, y0, y1 = cfg.tip_boxes[i]

@@ -95,6 +95,7 @@ _SCHEMA: list[tuple[str, str, str, Callable[[Any], bool] | None, str]] = [
     ("constraints.cart_interval_m", "cart_interval_m", "pair?", None, ""),
     ("constraints.tip_boxes", "tip_boxes", "boxes", None, ""),
     ("constraints.target_guard_margin_m", "target_guard_margin_m", "num", _nonneg, "must be >= 0"),
+    ("constraints.target_interval_m", "target_interval_m", "pair?", None, ""),
     ("plant.pole_length_m", "pole_length_m", "num", _pos, "must be > 0"),
     ("schedule.mode", "mode", "str:episodes|continuous", None, ""),
     ("schedule.episodes_learning", "episodes_learning", "int", _nonneg, "must be >= 0"),
@@ -108,6 +109,10 @@ _SCHEMA: list[tuple[str, str, str, Callable[[Any], bool] | None, str]] = [
     ("schedule.init_time_limit_s", "init_time_limit_s", "num", _pos, "must be > 0"),
     ("schedule.initial_state", "initial_state", "state", None, ""),
 ]
+
+
+#: keys an experiment file may leave out, and the value they then take
+_OPTIONAL: dict[str, Any] = {"constraints.target_interval_m": None}
 
 
 def _get(doc: dict[str, Any], dotted: str) -> tuple[bool, Any]:
@@ -190,6 +195,9 @@ def parse_d1(doc: dict[str, Any], where: str = "<experiment>") -> D1Config:
     values: dict[str, Any] = {}
     for key, fld, kind, check, msg in _SCHEMA:
         found, raw = _get(doc, key)
+        if not found and key in _OPTIONAL:
+            values[fld] = _OPTIONAL[key]
+            continue
         if not found:
             raise ConfigError(f"{where}: {key}: missing")
         val = _convert(where, key, kind, raw)
@@ -206,6 +214,11 @@ def parse_d1(doc: dict[str, Any], where: str = "<experiment>") -> D1Config:
     cfg = D1Config(**values)
     if cfg.eval_policy == cfg.learning_policy == "roulette":
         pass
+    if cfg.target_interval_m is None and cfg.target_guard_margin_m > 0 and cfg.cart_interval_m is not None:
+        lo, hi = cfg.cart_interval_m
+        if lo + cfg.target_guard_margin_m >= hi - cfg.target_guard_margin_m:
+            raise ConfigError(f"{where}: constraints.target_guard_margin_m: {cfg.target_guard_margin_m} m leaves no "
+                              f"target inside the cart interval {list(cfg.cart_interval_m)}")
     if cfg.renewal_min_interval_s >= cfg.renewal_max_interval_s:
         raise ConfigError(f"{where}: decision.min_interval_s: must be < decision.max_interval_s")
     if cfg.mode == "episodes" and cfg.episodes_learning + cfg.episodes_eval == 0:

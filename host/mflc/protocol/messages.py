@@ -13,7 +13,7 @@ from typing import ClassVar
 from mflc.errors import DecodeError, EncodeError
 
 PROTOCOL_VERSION = 1
-SCHEMA_HASH = 0x66FCEDB8
+SCHEMA_HASH = 0x847E94EA
 MAX_PAYLOAD = 520
 TABLE_CHUNK_SIZE = 512
 
@@ -1079,6 +1079,7 @@ PARAMS: dict[str, ParamInfo] = {
     "d2l_v_step": ParamInfo(65, "d2l_v_step", "q16", 66, 655360000, 1310720, True, 'D2 lean action axis V_out: grid step [V]'),
     "d2l_kp": ParamInfo(66, "d2l_kp", "q16", -655360000, 655360000, -45875200, False, 'D2 lean PD (fig. 3.7) gain on theta_T - theta [V/rad]: V = -kp (theta_T - theta) ... sign per plant convention'),
     "d2l_kd": ParamInfo(67, "d2l_kd", "q16", -655360000, 655360000, -917504, False, 'D2 lean PD gain on omega [V/(rad/s)]: D = -kd * omega'),
+    "d1_target_range": ParamInfo(70, "d1_target_range", "i32", -2147483648, 2147483647, 0, False, 'substitute-target guard: x_T = x + dx is clipped into [lo, hi] at every decision, packed lo | hi << 16 (int16 each) [1e-3 m]; lo >= hi: no clip'),
     "d2d_x_min": ParamInfo(80, "d2d_x_min", "q16", -6553600, 6553600, -655360, True, 'D2 drone state axis x: first grid point [m] (Table 3.5)'),
     "d2d_x_max": ParamInfo(81, "d2d_x_max", "q16", -6553600, 6553600, 655360, True, 'D2 drone state axis x: last grid point [m]'),
     "d2d_x_step": ParamInfo(82, "d2d_x_step", "q16", 66, 6553600, 131072, True, 'D2 drone state axis x: grid step [m]'),
