@@ -70,6 +70,9 @@ class Trial:
     renewals: int
     violations: int
     x_target_final: float
+    #: constraint encounters in the initialisation section that followed this trial (the fixed init controller,
+    #: not the learned control; d1.py TrialResult.init_violations)
+    init_violations: int = 0
 
 
 @dataclass
@@ -295,6 +298,8 @@ class D1Trainer:
                 violations += 1
                 if len(self.prog.constraint_points) < MAX_AREA_POINTS:
                     self.prog.constraint_points.append([0 if hit == "cart" else 1, round(x, 4), round(th, 4), k])
+            if hit and act.section == 3 and not in_violation and self.prog.trials:
+                self.prog.trials[-1]["init_violations"] = self.prog.trials[-1].get("init_violations", 0) + 1
             in_violation = hit is not None
             if act.section == 2 and prev_section == 1 and len(self.prog.capture_points) < MAX_AREA_POINTS:
                 self.prog.capture_points.append([round(x, 4), round(th, 4), k])
@@ -415,6 +420,8 @@ def summarise(cfg: D1Config, prog: Progress, wall_s: float, firmware: str) -> di
         "episodes_to_stable_rate": stable,
         "constraint_violations_learning": int(sum(t["violations"] for t in learn)),
         "constraint_violations_greedy": int(sum(t["violations"] for t in greedy)),
+        "init_violations_learning": int(sum(t.get("init_violations", 0) for t in learn)),
+        "init_violations_greedy": int(sum(t.get("init_violations", 0) for t in greedy)),
         "swing_up_time_greedy_median_s": float(np.median([t["duration_s"] for t in g_succ])) if g_succ else None,
         "reasons": {r: sum(1 for t in trials if t["reason"] == r) for r in sorted({t["reason"] for t in trials})},
         "sim_time_s": prog.sim_time_s,
