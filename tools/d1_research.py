@@ -2,7 +2,7 @@
 
 Usage:
     python tools/d1_research.py experiments/d1_subject1_constructed.toml [more.toml ...] [--plant fast|hil]
-                                [--max-trials N] [--json out.json] [--plot out.png]
+                                [--max-trials N] [--seed N | --seeds A-B] [--json out.json] [--plot out.png]
 
 ``--plant hil`` (default) runs the project's plant, hil_sim.plants.cart_pendulum.CartPendulum (constraints are
 detected by mflc.learning.d1 from the experiment file, not by the plant). ``--plant fast`` is the stand-in written
@@ -171,24 +171,44 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plant", choices=["fast", "hil"], default="hil")
     ap.add_argument("--max-trials", type=int, default=None)
     ap.add_argument("--seed", type=int, default=None, help="override the file's seed")
+    ap.add_argument("--seeds", default=None, metavar="A-B",
+                    help="run every file with each seed A..B and print a robustness summary per file: greedy "
+                         "success >= 95%% with 0 greedy violations counts as a pass")
     ap.add_argument("--json", default=None)
     ap.add_argument("--plot", default=None)
     args = ap.parse_args(argv)
     results = []
     runs = []
+    if args.seeds is not None:
+        a, _, b = args.seeds.partition("-")
+        seeds: list[int | None] = list(range(int(a), int(b or a) + 1))
+    else:
+        seeds = [args.seed]
     for f in args.files:
-        cfg = load_d1(f)
-        if args.seed is not None:
-            cfg.seed = args.seed
-        plant = make_plant(cfg, args.plant)
-        res = d1.run_experiment(cfg, plant, max_trials=args.max_trials)
-        s = summarise(cfg, res)
-        s["plant"] = args.plant
-        s["seed"] = cfg.seed
-        results.append(s)
-        runs.append((cfg, res))
-        print(json.dumps(s))
-        sys.stdout.flush()
+        per_file = []
+        for seed in seeds:
+            cfg = load_d1(f)
+            if seed is not None:
+                cfg.seed = seed
+            plant = make_plant(cfg, args.plant)
+            res = d1.run_experiment(cfg, plant, max_trials=args.max_trials)
+            s = summarise(cfg, res)
+            s["plant"] = args.plant
+            s["seed"] = cfg.seed
+            results.append(s)
+            per_file.append(s)
+            runs.append((cfg, res))
+            print(json.dumps(s) if args.seeds is None else
+                  f"{cfg.name} seed {cfg.seed:3d}: greedy {s['success_eval']:.3f} of {s['eval_trials']}, "
+                  f"violations {s['violations_eval']}, init violations {s['init_violations_eval']}")
+            sys.stdout.flush()
+        if args.seeds is not None:
+            ok = sum(1 for s in per_file if s["success_eval"] >= 0.95 and s["violations_eval"] == 0)
+            print(f"SUMMARY {per_file[0]['name']} seeds {args.seeds}: pass {ok}/{len(per_file)}, greedy success "
+                  f"min {min(s['success_eval'] for s in per_file):.3f} mean "
+                  f"{np.mean([s['success_eval'] for s in per_file]):.3f}, violations "
+                  f"{sum(s['violations_eval'] for s in per_file)}, init violations "
+                  f"{sum(s['init_violations_eval'] for s in per_file)}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     if args.plot:
