@@ -9,9 +9,12 @@
  * EXPERIENCE CONTRACT (table_id 0; also firmware/app/README.md, section D1)
  * -------------------------------------------------------------------------
  * Renewal record: at every knowledge renewal except a trial's first decision:
- *     state = s of the previous decision, action = a, next_state = s' recognised now, next_action = a' just
- *     selected, events = bit7 if an over-speed was seen during the interval, raw[7] = 0.
- * Terminal record: when a trial ends: next_action = 0xFFFF, events bit5 (END) plus
+ *     state = s of the previous decision, action = a, next_state = s' recognised now, next_action = 0xFFFE
+ *     (pending: a' is selected at the start of the next tick, after the host's Q_UPDATE of (s, a) sent on
+ *     receipt of this record has been applied at the tick boundary; the next record's action is a'),
+ *     events = bit7 if an over-speed was seen during the interval, raw[7] = 0.
+ * Terminal record: when a trial ends: next_action = 0xFFFF (action = 0xFFFF too when the host ended the trial
+ *     between a renewal and its decision: nothing to update), events bit5 (END) plus
  *     bit0 success (captured and held d1_hold_ticks), bit1 cart constraint, bit2 tip constraint,
  *     bit3 out of the learning range, bit6 renewal limit reached (the reference bootstraps from next_state
  *     then), bit7 over speed in the interval; next_state = the state recognised at that tick; raw[7] says why:

@@ -25,10 +25,16 @@
  *                 round(a (dx_max - dx_min) / (n - 1)) (the grid interpolated between the Q16.16 end points).
  *   SWING         each later tick, in this order: swing_max update; constraint (cart, tip) or out of the
  *                 learning range -> trial ends; capture region -> HOLD (the stabiliser runs this tick);
- *                 over-speed flag; renewal due (bottom crossing with >= renew_min_ticks since the last
+ *                 over-speed flag; trial ticks >= trial_ticks -> trial ends (time); renewal due (bottom
+ *                 crossing with >= renew_min_ticks since the last
  *                 decision, or >= renew_max_ticks) -> s' = cluster; if renewal_limit != 0 and renewals >=
- *                 renewal_limit the trial ends (renewals) else a' = select(s'), x_T = x + dx[a'], a renewal
- *                 record; then trial ticks >= trial_ticks -> trial ends (time). Output swing_pd.
+ *                 renewal_limit the trial ends (renewals) else a renewal record closes (s, a) with s' and
+ *                 next_action D1_PENDING_ACTION, and the decision in s' is PENDING: it is taken at the start
+ *                 of the next tick, a' = select(s'), x_T = x_renewal + dx[a'] (x at the renewal), before that
+ *                 tick's checks; this tick still outputs swing_pd to the old x_T. The one-tick deferral lets
+ *                 the learner's update of (s, a), sent when the record arrives, reach the table (applied at
+ *                 the tick boundary) before a' is chosen from it, as the reference updates before it selects.
+ *                 Output swing_pd.
  *   HOLD          (the reference's _hold) hold_ticks stabiliser outputs about the last x_T; each later tick
  *                 checks constraint_hit (cart, tip; not the learning range) -> ends (constraint), |theta| >
  *                 fall_angle -> ends (fell), hold_ticks outputs done -> ends (success).
@@ -87,6 +93,7 @@ enum d1_reason {
 
 #define D1_MAX_BOXES 2u
 #define D1_NO_ACTION 0xFFFFu
+#define D1_PENDING_ACTION 0xFFFEu /* next_action of a renewal record: a' is chosen on the next tick */
 
 /* Sensor frame of the cart-pendulum (Q16.16 SI). */
 typedef struct {
@@ -133,7 +140,7 @@ typedef struct {
 /* One experience record (firmware/app/README.md, D1). */
 typedef struct {
     uint32_t state, next_state;
-    uint16_t action, next_action;    /* next_action D1_NO_ACTION: terminal */
+    uint16_t action, next_action;    /* next_action D1_NO_ACTION: terminal; D1_PENDING_ACTION: renewal */
     uint8_t events;                  /* D1_EV_* */
     uint8_t reason;                  /* enum d1_reason */
     uint8_t section;                 /* section after the event */
@@ -161,6 +168,8 @@ typedef struct {
     uint32_t n_x, n_w, n_actions;
     uint8_t section;
     bool start_pending;      /* the next tick starts a trial */
+    bool decide_pending;     /* the decision in state is taken at the start of the next tick */
+    q16_t decide_x;          /* cart position at the renewal (x_T = decide_x + dx[a']) */
     uint32_t trial;          /* trials started */
     /* trial */
     uint32_t state;          /* s of the current decision */

@@ -182,10 +182,22 @@ static q16_t d1_target(const d1_ctrl_t *c, q16_t x, uint32_t a)
     return xt;
 }
 
+/* The decision of a knowledge renewal, taken on the tick after it (control.h: SWING). */
+static void take_decision(d1_ctrl_t *c, d1_select_fn select, void *ctx, d1_tick_t *out)
+{
+    uint32_t a = select != NULL ? select(ctx, c->state) : c->n_actions / 2u;
+    if (a >= c->n_actions) a = c->n_actions / 2u;
+    c->action = (uint16_t)a;
+    c->x_target = d1_target(c, c->decide_x, a);
+    c->decide_pending = false;
+    out->flags |= D1_TICK_DECISION;
+}
+
 static void trial_start(d1_ctrl_t *c, const d1_sensors_t *s, d1_select_fn select, void *ctx, d1_tick_t *out)
 {
     c->trial++;
     c->section = D1_SWING;
+    c->decide_pending = false;
     c->state = d1_cluster(c, s->x, s->omega);
     uint32_t a = select != NULL ? select(ctx, c->state) : c->n_actions / 2u;
     if (a >= c->n_actions) a = c->n_actions / 2u;
@@ -245,6 +257,10 @@ static void trial_end(d1_ctrl_t *c, const d1_sensors_t *s, uint8_t events, uint8
     }
     r->next_state = d1_cluster(c, s->x, s->omega);
     r->next_action = D1_NO_ACTION;
+    if (c->decide_pending) { /* ended from outside (d1_abort) between a renewal and its decision */
+        r->action = D1_NO_ACTION;
+        c->decide_pending = false;
+    }
     r->events = (uint8_t)(r->events | D1_EV_END | events);
     r->reason = reason;
     if (to_init && c->cfg.mode == D1_MODE_CONTINUOUS) {
@@ -257,7 +273,7 @@ static void trial_end(d1_ctrl_t *c, const d1_sensors_t *s, uint8_t events, uint8
 }
 
 /* A SWING tick after the trial's first (run_trial's loop body after the step). */
-static void swing_tick(d1_ctrl_t *c, const d1_sensors_t *s, d1_select_fn select, void *ctx, d1_tick_t *out)
+static void swing_tick(d1_ctrl_t *c, const d1_sensors_t *s, d1_tick_t *out)
 {
     const d1_config_t *k = &c->cfg;
     c->since++;
@@ -280,17 +296,19 @@ static void swing_tick(d1_ctrl_t *c, const d1_sensors_t *s, d1_select_fn select,
     if (d1_is_over_speed(k, s->theta, s->omega)) c->over_speed = true;
     bool crossing = d1_bottom_crossing(c->theta_prev, s->theta);
     c->theta_prev = s->theta;
+    if (c->trial_ticks >= k->trial_ticks) {
+        trial_end(c, s, 0u, D1_REASON_TIME, true, out, NULL);
+        return;
+    }
     if ((crossing && c->since >= k->renew_min_ticks) || c->since >= k->renew_max_ticks) {
         uint32_t s_next = d1_cluster(c, s->x, s->omega);
         if (k->renewal_limit != 0u && c->renewals >= k->renewal_limit) {
             trial_end(c, s, D1_EV_RENEWALS, D1_REASON_RENEWALS, true, out, NULL);
             return;
         }
-        uint32_t a = select != NULL ? select(ctx, s_next) : c->n_actions / 2u;
-        if (a >= c->n_actions) a = c->n_actions / 2u;
         d1_record_t *r = new_record(c, out);
         r->next_state = s_next;
-        r->next_action = (uint16_t)a;
+        r->next_action = D1_PENDING_ACTION;
         r->reason = D1_REASON_RENEWAL;
         r->section = D1_SWING;
         c->renewals++;
@@ -298,13 +316,9 @@ static void swing_tick(d1_ctrl_t *c, const d1_sensors_t *s, d1_select_fn select,
         c->swing_max = sw;
         c->over_speed = false;
         c->state = s_next;
-        c->action = (uint16_t)a;
-        c->x_target = d1_target(c, s->x, a);
+        c->decide_pending = true;
+        c->decide_x = s->x;
         c->since = 0u;
-        out->flags |= D1_TICK_DECISION;
-    }
-    if (c->trial_ticks >= k->trial_ticks) {
-        trial_end(c, s, 0u, D1_REASON_TIME, true, out, NULL);
     }
 }
 
@@ -364,12 +378,21 @@ int d1_step(d1_ctrl_t *c, const d1_sensors_t *s_in, d1_select_fn select, void *c
     if (s.theta > Q16_PI || s.theta < -Q16_PI) s.theta = q16_wrap_pi(s.theta);
     const d1_config_t *k = &c->cfg;
 
+    /* a renewal's decision, deferred from the last tick: the table now holds the update of what it closed */
+    if (c->decide_pending) {
+        if (c->section == D1_SWING) {
+            take_decision(c, select, ctx, out);
+        } else {
+            c->decide_pending = false;
+        }
+    }
+
     /* checks on this tick's observation (section transitions) */
     if (c->start_pending) {
         c->start_pending = false;
         trial_start(c, &s, select, ctx, out);
     } else if (c->section == D1_SWING) {
-        swing_tick(c, &s, select, ctx, out);
+        swing_tick(c, &s, out);
     } else if (c->section == D1_INVERTED) {
         hold_tick(c, &s, out);
     }

@@ -219,7 +219,9 @@ class D1Trainer:
             reward = cfg.reward_over_speed * cfg.reward_r
         else:
             reward = d1_reward(cfg, iv, prev_swing)
-        if learn and not (terminal and reason == "time" and cfg.reward_timeout == 0.0):
+        if e.action >= self.rec.n_actions:
+            pass  # a trial ended from outside between a renewal and its decision: no decision to update
+        elif learn and not (terminal and reason == "time" and cfg.reward_timeout == 0.0):
             s_next = e.next_state if (not terminal or reason == "renewals" or cfg.bootstrap_terminal) else None
             substitute_target_update(self.q, e.state, e.action, reward, s_next, cfg.alpha, cfg.gamma)
             self.fw.q_update(0, e.state, e.action, int(quantise(self.q[e.state, e.action], FRAC_BITS)))

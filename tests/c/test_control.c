@@ -204,27 +204,42 @@ static void test_d1_state_machine(void)
         CHECK_EQ(t.flags, 0);
     }
     s.x = Q16_MILLI(100);
-    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK); /* 150 ticks after the decision */
-    CHECK_EQ(t.flags, D1_TICK_DECISION);
+    unsigned calls0 = sc.calls;
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK); /* 150 ticks after the decision: renewal */
+    CHECK_EQ(t.flags, 0);                         /* the decision in s' is pending: none this tick */
+    CHECK_EQ(sc.calls, calls0);
+    CHECK_EQ(u, d1_swing_pd(&k, Q16_MILLI(200), Q16_MILLI(100), 0)); /* still the old x_T this tick */
     CHECK_EQ(t.n_records, 1);
     CHECK_EQ(t.rec[0].state, 5u * 15u + 7u);
     CHECK_EQ(t.rec[0].action, 8);
     CHECK_EQ(t.rec[0].next_state, 6u * 15u + 8u); /* x 0.1 -> grid 0.2 (half-way goes up), omega 1 -> 2 */
-    CHECK_EQ(t.rec[0].next_action, 8);
+    CHECK_EQ(t.rec[0].next_action, D1_PENDING_ACTION);
     CHECK_EQ(t.rec[0].reason, D1_REASON_RENEWAL);
     CHECK_EQ(t.rec[0].renewals, 2);
     CHECK_EQ(t.rec[0].events, 0);
     CHECK_EQ(t.rec[0].swing_max, Q16_PI - Q16_MILLI(3100));
     CHECK_EQ(t.rec[0].x_target, Q16_MILLI(200));
     CHECK_EQ(t.rec[0].trial, 1u);
-    /* a crossing >= 20 ticks later renews; over speed is impossible here, so record it manually later */
-    for (int i = 0; i < 19; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    /* the next tick takes the decision: a' = select(s'), x_T = x at the renewal + dx[a'] (not this tick's x) */
+    s.x = Q16_MILLI(120);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.flags, D1_TICK_DECISION);
+    CHECK_EQ(t.n_records, 0);
+    CHECK_EQ(sc.calls, calls0 + 1);
+    CHECK_EQ(sc.last_state, 6u * 15u + 8u);
+    CHECK_EQ(c.x_target, Q16_MILLI(100) + Q16_MILLI(200));
+    CHECK_EQ(u, d1_swing_pd(&k, c.x_target, Q16_MILLI(120), 0));
+    /* a crossing >= 20 ticks after the renewal renews; over speed is impossible here, so record it manually later */
+    for (int i = 0; i < 18; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
     s.theta = Q16_MILLI(3100);
     CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
-    CHECK_EQ(t.flags, D1_TICK_DECISION); /* 20 ticks, crossing: third decision */
+    CHECK_EQ(t.flags, 0); /* 20 ticks, crossing: the third renewal, its decision on the next tick */
     CHECK_EQ(t.rec[0].renewals, 3);
+    CHECK_EQ(t.rec[0].next_action, D1_PENDING_ACTION);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.flags, D1_TICK_DECISION);
     /* the 4th renewal is due with renewals = 3 = limit: the trial ends (renewals), INIT on the same tick */
-    for (int i = 0; i < 19; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    for (int i = 0; i < 18; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
     s.theta = Q16_MILLI(-3100);
     unsigned calls = sc.calls;
     CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
@@ -327,15 +342,19 @@ static void test_d1_target_guard(void)
     CHECK_EQ(t.flags, D1_TICK_DECISION | D1_TICK_TRIAL_START);
     CHECK_EQ(c.x_target, Q16_MILLI(250));          /* 0.1 + 0.2 = 0.3, clipped to 0.25 */
     CHECK_EQ(u, d1_swing_pd(&k, Q16_MILLI(250), Q16_MILLI(100), 0));
-    s = hanging(Q16_MILLI(40), Q16_PI, 0);          /* the next decision (max interval) from x = 0.04: 0.24 */
+    s = hanging(Q16_MILLI(40), Q16_PI, 0);          /* the next renewal (max interval) at x = 0.04 */
     for (int i = 1; i < 150; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
     CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
-    CHECK_EQ(t.flags, D1_TICK_DECISION);
+    CHECK_EQ(t.n_records, 1);
     CHECK_EQ(t.rec[0].x_target, Q16_MILLI(250));   /* the closed decision's clipped target */
-    CHECK_EQ(c.x_target, Q16_MILLI(40) + Q16_MILLI(200)); /* inside: unchanged */
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.flags, D1_TICK_DECISION);            /* its decision: 0.04 + 0.2 = 0.24, inside: unchanged */
+    CHECK_EQ(c.x_target, Q16_MILLI(40) + Q16_MILLI(200));
     sc.action = 0;                                  /* dx = -0.2 from x = -0.2: -0.4, clipped to -0.3 */
     s = hanging(Q16_MILLI(-200), Q16_PI, 0);
-    for (int i = 1; i < 150; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    for (int i = 2; i < 150; i++) CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
+    CHECK_EQ(t.n_records, 1);
     CHECK_EQ(d1_step(&c, &s, sel_fixed, &sc, &u, &t), MFLC_OK);
     CHECK_EQ(t.flags, D1_TICK_DECISION);
     CHECK_EQ(c.x_target, Q16_MILLI(-300));

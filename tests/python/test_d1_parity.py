@@ -305,8 +305,8 @@ def check_outcomes(trials, records) -> None:
         assert bool(e.events & 1) == res.success
         assert abs(e.raw[8] / 1e4 - res.x_target_final) <= 1.5e-4
     for r, nxt in zip(records, records[1:]):
-        if r.next_action != 0xFFFF:  # a renewal record chains to the next decision
-            assert (r.next_state, r.next_action) == (nxt.state, nxt.action)
+        if r.next_action != 0xFFFF:  # a renewal record chains to the next decision, taken on the next tick
+            assert r.next_action == 0xFFFE and r.next_state == nxt.state
 
 
 def first_mismatch(a: list, b: list) -> int | None:

@@ -168,16 +168,21 @@ def check_run(acts, exps, inputs, table) -> None:
     assert all(not (a[3] & 1) for a in acts), "failsafe engaged"
     decisions = [e for e in exps if e[6] != 0xFFFF]
     assert len(decisions) >= len(inputs) // MAX_TICKS - 2
-    # the first decision has no previous one: records start with the second
-    assert sum(1 for a in acts if a[3] & 8) == len(decisions) + 1
+    # the first decision has no previous one: records start with the second; a renewal's decision is taken on
+    # the tick after it (D1_PENDING_ACTION), so one on the last input tick has not been taken yet
+    last_pending = decisions[-1][0] == len(inputs) - 1
+    assert sum(1 for a in acts if a[3] & 8) == len(decisions) + (0 if last_pending else 1)
     for (k, _tick, table_id, _s, _a, next_state, next_action, _ev, _raw) in decisions:
         x, _, _, omega = inputs[k]
         assert table_id == 0
         assert next_state == state_of(x, omega), f"tick {k + 1}: state {next_state}, expected {state_of(x, omega)}"
-        assert next_action == greedy(table[next_state]), f"tick {k + 1}: action {next_action} for state {next_state}"
-    # consecutive records chain: (state, action) of one = (next_state, next_action) of the previous
+        assert next_action == 0xFFFE, f"tick {k + 1}: next_action {next_action}, expected pending"
+    # every decision is the greedy action of its state, and the records chain: the state of one is the
+    # next_state of the previous
+    for _k, _tick, _t, state, action, *_ in decisions:
+        assert action == greedy(table[state]), f"action {action} for state {state}"
     for p, q in zip(decisions, decisions[1:]):
-        assert (q[3], q[4]) == (p[5], p[6])
+        assert q[3] == p[5]
     ties = {e[5] for e in decisions if (table[e[5]] == table[e[5]].max()).sum() > 1}
     assert ties, "no tie row was exercised"
 

@@ -215,7 +215,7 @@ typedef struct {
     uint32_t state; /* state index at the previous decision */
     uint16_t action; /* action index taken at the previous decision */
     uint32_t next_state; /* state index now */
-    uint16_t next_action; /* action index chosen now (0xFFFF: none, the episode ended) */
+    uint16_t next_action; /* action index chosen now (0xFFFF: none, the episode ended; 0xFFFE: chosen on the next tick, D1) */
     uint8_t events; /* bit0 success, bit1 cart constraint, bit2 tip constraint, bit3 out of range, bit4 collision, bit5 episode end */
     uint16_t raw_len; /* elements used in raw */
     int16_t raw[12]; /* design-specific raw quantities (firmware/app/README: per design) */

@@ -447,9 +447,15 @@ class D1Runner:
         reason = "time"
         success = False
         violations = 0
+        pending = False  # a renewal's decision, taken on the next tick (firmware/core/control.h, SWING)
+        x_dec = x
         while True:
             v = swing_pd(cfg, x_t, x, xd)
             x, xd, th, w = self._step(v)
+            if pending:
+                a = lr.select(s, policy)
+                x_t = guard_target(cfg, x_dec + float(rec.dx[a]))
+                pending = False
             if tr is not None:
                 tr.append((self.t, x, th, x_t, v))
             sw = swing_angle(th)
@@ -480,6 +486,12 @@ class D1Runner:
             since = self.t - last_renewal_t
             crossing = bottom_crossing(th_prev, th)
             th_prev = th
+            if self.t - t0 >= time_limit_s:
+                reason = "time"
+                if learn and cfg.reward_timeout != 0.0:
+                    iv.timeout = True
+                    lr.update(s, a, d1_reward(cfg, iv, prev_swing), None)
+                break
             if (crossing and since >= cfg.renewal_min_interval_s) or since >= cfg.renewal_max_interval_s:
                 s_next = rec.cluster(x, w)
                 if renewals >= renewal_limit:  # downward after the renewal limit: initialise (seed 2.3.1.4)
@@ -494,16 +506,12 @@ class D1Runner:
                     prev_swing = iv.swing_max_rad
                 iv = Interval(swing_max_rad=swing_angle(th))
                 s = s_next
-                a = lr.select(s, policy)
-                x_t = guard_target(cfg, x + float(rec.dx[a]))
+                # the decision in s_next is taken on the next tick, after this update reached the firmware's
+                # table (one-tick deferral); x_T is relative to the cart position at the renewal
+                pending = True
+                x_dec = x
                 renewals += 1
                 last_renewal_t = self.t
-            if self.t - t0 >= time_limit_s:
-                reason = "time"
-                if learn and cfg.reward_timeout != 0.0:
-                    iv.timeout = True
-                    lr.update(s, a, d1_reward(cfg, iv, prev_swing), None)
-                break
         return TrialResult(success, reason, policy, t0, self.t - t0, renewals, x_t, violations, trace=tr)
 
     def _hold(self, x_ref: float, hold_s: float, tr: list | None) -> tuple[str, bool]:

@@ -479,7 +479,7 @@ class ExperienceMsg(Message):
     state: int = 0  # state index at the previous decision
     action: int = 0  # action index taken at the previous decision
     next_state: int = 0  # state index now
-    next_action: int = 0  # action index chosen now (0xFFFF: none, the episode ended)
+    next_action: int = 0  # action index chosen now (0xFFFF: none, the episode ended; 0xFFFE: chosen on the next tick, D1)
     events: int = 0  # bit0 success, bit1 cart constraint, bit2 tip constraint, bit3 out of range, bit4 collision, bit5 episode end
     raw: list[int] = field(default_factory=list)  # design-specific raw quantities (firmware/app/README: per design)
 
