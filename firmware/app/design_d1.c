@@ -213,7 +213,14 @@ static void d1_tick(app_t *a, bool running)
     const mflc_hil_cart_t *in = &a->sensor.u.hil_cart;
     d1_sensors_t s;
     d1_sensors(in, &s);
+    bool guarded = (a->fs.reasons & FAILSAFE_REASON_GUARD) != 0u;
     (void)failsafe_guard(&a->fs, s.x, s.theta);
+    if (running && !guarded && (a->fs.reasons & FAILSAFE_REASON_GUARD) != 0u) {
+        /* the hard limit ends the trial the learned control was in (the hold does not check the learning
+         * range): a terminal record, out of range, tells the learner; the rig waits to be put back */
+        d1_record_t r;
+        if (d1_abort(c, &s, D1_EV_RANGE, D1_REASON_RANGE, false, &r)) d1_send_record(a, in, &r);
+    }
 
     q16_t volts = 0;
     uint8_t section = D1_WAIT;

@@ -275,6 +275,7 @@ class D1Trainer:
         violations = 0
         in_violation = False
         prev_section = -1
+        in_trial = False
         trial_no = -1
         trace: list[tuple[float, float, float]] = []
         # host-side watchdog: a trial that reports no end within its limits plus margin is ended by EPISODE end
@@ -309,6 +310,8 @@ class D1Trainer:
                 t_start = self.prog.sim_time_s - dt  # the swing starts (after waiting / initialisation)
                 trace = []
             prev_section = act.section
+            if act.section != 5:  # 5: failsafe output, the control function's section is not shown
+                in_trial = act.section in (1, 2)
             learn = self._learns(k)
             ended: M.ExperienceMsg | None = None
             for e in exps:
@@ -345,6 +348,17 @@ class D1Trainer:
                     since_end = 0
                 continue
             since_end = 0
+            if ended is None and in_trial:
+                # the rig needs a reset in the middle of a trial and the firmware sent no terminal record (older
+                # firmware): the trial ends here, unrewarded, so that it is not run again from the same seed
+                tr = Trial(k, policy, False, "guard", t_start, self.prog.sim_time_s - t_start, 0, violations, x)
+                self.prog.trials.append(asdict(tr))
+                if self.on_trial:
+                    self.on_trial(tr, self.prog)
+                k += 1
+                self.prog.trial = k
+                if n_total is not None and k >= n_total:
+                    return
             if ended is not None:
                 reason = REASONS.get(ended.raw[7], "?")
                 tr = Trial(k, policy, bool(ended.events & EV_SUCCESS), reason, t_start,

@@ -432,3 +432,32 @@ def test_d1_closed_loop_parity(p8m8, kind):
     print(f"\nclosed loop {kind}: {n} ticks, {len(r_dec)} decisions, trials {[t.reason for t, _ in trials]}: "
           f"max |dx| = {dx:.2e} m, max |dtheta| = {dth:.2e} rad")
     assert dx <= TOL_X and dth <= TOL_THETA
+
+
+@pytest.mark.native
+def test_track_guard_ends_the_running_trial_with_a_terminal_record(p8m8):
+    """The firmware's constraint guard (track_max, a hard limit beyond the learning range) engaging in the middle
+    of a trial ends that trial with a terminal record (out of range), so the learner sees it and the host does
+    not run the trial again; a new EPISODE start with the rig back releases the guard and starts a new trial."""
+    f = Firmware(p8m8, knowledge(p8m8, "constructed"), (0.0, 0.0, math.pi, 0.0))
+    try:
+        fw = f.fw
+        fw.set_params({"track_max": 1.2, "track_min": -1.2})
+        for _ in range(5):
+            f.act((0.0, 0.0, math.pi, 0.0))
+        assert f.rec.sections[-1] == SECTION["swing"] and not f.records
+        f.tick += 1
+        act, exps = fw.step_cart(f.tick, 1.25, 0.0, 0.3, 0.0)  # upright in the hold or swinging: beyond the limit
+        assert act.flags & 2 and act.section == 5, act  # guard latched, failsafe output
+        assert len(exps) == 1, exps
+        e = exps[0]
+        assert e.next_action == 0xFFFF and e.events & 0x20 and e.events & 0x08 and e.raw[7] == 3, e  # END, RANGE
+        f.tick += 1
+        act, exps = fw.step_cart(f.tick, 1.25, 0.0, 0.3, 0.0)
+        assert act.flags & 2 and not exps  # no second record while the guard holds
+        fw.episode(1, 1)
+        f.tick += 1
+        act, exps = fw.step_cart(f.tick, 0.0, 0.0, math.pi, 0.0)  # the rig put back: released, a new trial
+        assert not act.flags & 2 and act.section == SECTION["swing"], act
+    finally:
+        f.close()
