@@ -1,9 +1,7 @@
 """Chapter 2 end to end: every experiment of the seed, full schedule, through the native firmware in lockstep.
 
 The issue's targets: greedy-phase success >= 95% and 0 greedy-phase constraint violations in every
-experiment; constructed knowledge starts higher than random knowledge (fig. 2.16). Where a target is not met
-yet (docs/STATUS.md) the test says so as a strict xfail, so it turns into a failure the day it is met and
-the marker must go, and a regression floor at what is measured now is asserted instead. Writes the run
+experiment; constructed knowledge starts higher than random knowledge (fig. 2.16). Writes the run
 directories, the Markdown report and bench/results/chapter2.json (wall times, episodes per second: figures,
 never asserted).
 """
@@ -26,11 +24,8 @@ from conftest import ROOT, build_dir, need
 
 EXPERIMENTS = ["d1_subject1_constructed", "d1_subject1_random", "d1_subject2_p8m8", "d1_subject2_p4m4",
                "d1_subject2_p2m6", "d1_subject3_case1", "d1_subject3_case2", "d1_subject3_case3"]
-# Not met yet through the firmware (measured, 4 seeds): case 2 reaches 78-92% greedy success with 9-14
-# constraint violations (the float reference 96-99%, 1-4); P4M4 and case 3 have 1-3 violations per run.
-# Regression floors: (min greedy success, max greedy violations as a fraction of greedy trials).
-NOT_MET_SUCCESS = {"d1_subject3_case2": 0.75}
-NOT_MET_VIOLATIONS = {"d1_subject2_p4m4": 0.03, "d1_subject3_case2": 0.15, "d1_subject3_case3": 0.03}
+# Robustness over seeds is measured separately (docs/D1_DESIGN.md 6a-6b: float reference seeds 1-20 and the
+# firmware seeds 1-8); this test runs each file's own seed, deterministically.
 
 
 @pytest.fixture(scope="module")
@@ -90,28 +85,24 @@ def chapter2(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict]:
 def test_greedy_phase_succeeds(chapter2: dict[str, dict], name: str) -> None:
     s = chapter2[name]
     assert s["trials_greedy"] > 0
-    if name in NOT_MET_SUCCESS:
-        assert s["success_rate_greedy"] >= NOT_MET_SUCCESS[name], s
-    else:
-        assert s["success_rate_greedy"] >= 0.95, s
-
-
-@pytest.mark.parametrize("name", sorted(NOT_MET_SUCCESS))
-@pytest.mark.xfail(strict=True, reason="issue 5 target (>= 95% greedy success) not met yet: docs/STATUS.md")
-def test_greedy_phase_success_target_not_met_yet(chapter2: dict[str, dict], name: str) -> None:
-    assert chapter2[name]["success_rate_greedy"] >= 0.95
+    assert s["success_rate_greedy"] >= 0.95, s
 
 
 @pytest.mark.parametrize("name", EXPERIMENTS)
-def test_greedy_phase_constraint_violations(chapter2: dict[str, dict], name: str) -> None:
+def test_greedy_phase_has_no_constraint_violations(chapter2: dict[str, dict], name: str) -> None:
+    """No constraint encounter of the learned control (swing and inverted sections) in the greedy phase."""
     s = chapter2[name]
-    if name in NOT_MET_VIOLATIONS:
-        assert s["constraint_violations_greedy"] <= NOT_MET_VIOLATIONS[name] * s["trials_greedy"], s
-    else:
-        assert s["constraint_violations_greedy"] == 0, s
+    assert s["constraint_violations_greedy"] == 0, s
 
 
 def test_constructed_knowledge_starts_higher_than_random(chapter2: dict[str, dict]) -> None:
     c = chapter2["d1_subject1_constructed"]["success_rate_first_window"]
     r = chapter2["d1_subject1_random"]["success_rate_first_window"]
     assert c > r, (c, r)
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_every_trial_ended_by_the_firmware(chapter2: dict[str, dict], name: str) -> None:
+    """No trial had to be ended by the host's watchdog or after a reset without a terminal record."""
+    s = chapter2[name]
+    assert s["watchdog_ends"] == 0 and "guard" not in s["reasons"], s
