@@ -348,23 +348,17 @@ class D1Trainer:
                     since_end = 0
                 continue
             since_end = 0
-            if ended is None and in_trial:
-                # the rig needs a reset in the middle of a trial and the firmware sent no terminal record (older
-                # firmware): the trial ends here, unrewarded, so that it is not run again from the same seed
-                tr = Trial(k, policy, False, "guard", t_start, self.prog.sim_time_s - t_start, 0, violations, x)
-                self.prog.trials.append(asdict(tr))
-                if self.on_trial:
-                    self.on_trial(tr, self.prog)
-                k += 1
-                self.prog.trial = k
-                if n_total is not None and k >= n_total:
-                    return
+            tr: Trial | None = None
             if ended is not None:
-                reason = REASONS.get(ended.raw[7], "?")
-                tr = Trial(k, policy, bool(ended.events & EV_SUCCESS), reason, t_start,
+                tr = Trial(k, policy, bool(ended.events & EV_SUCCESS), REASONS.get(ended.raw[7], "?"), t_start,
                            self.prog.sim_time_s - t_start, int(ended.raw[6]),
                            max(violations, 1 if ended.events & (EV_CART | EV_TIP) else 0),
                            ended.raw[8] * 1e-4)
+            elif in_trial:
+                # the rig needs a reset in the middle of a trial and the firmware sent no terminal record (older
+                # firmware): the trial ends here, unrewarded, so that it is not run again from the same seed
+                tr = Trial(k, policy, False, "guard", t_start, self.prog.sim_time_s - t_start, 0, violations, x)
+            if tr is not None:
                 self.prog.trials.append(asdict(tr))
                 if tr.success and policy == cfg.eval_policy:
                     self.cart_trace = trace

@@ -316,6 +316,24 @@ def first_mismatch(a: list, b: list) -> int | None:
     return None if len(a) == len(b) else min(len(a), len(b))
 
 
+def shadow_run(cfg: d1.D1Config, table: np.ndarray, n_trials: int) -> tuple[Recorder, list, Firmware]:
+    """Reference and firmware in the shadow coupling for n_trials; asserts the exact logic parity (sections tick
+    by tick, decisions, trial outcomes) and returns both recordings."""
+    shadow = ShadowPlant(cfg, table)
+    try:
+        ref, trials = run_reference(cfg, rules.dequantise(table, 12), n_trials, shadow)
+    finally:
+        if shadow.fwc is not None:
+            shadow.fwc.close()
+    fwc = shadow.fwc
+    assert fwc is not None and len(trials) == n_trials and all(done for _, done in trials)
+    i = first_mismatch(ref.sections, fwc.rec.sections)
+    assert i is None, f"section mismatch at tick {i}: reference {ref.sections[i:i + 3]}, firmware {fwc.rec.sections[i:i + 3]}"
+    assert ref.decisions == fwc.decisions()
+    check_outcomes(trials, fwc.records)
+    return ref, trials, fwc
+
+
 @pytest.fixture(scope="module")
 def p8m8() -> d1.D1Config:
     need(build_dir("native") / "mflc_fw", "native firmware")
@@ -331,18 +349,7 @@ def test_d1_shadow_parity_tip_boxes_and_park():
     pytest.importorskip("hil_sim.plants.cart_pendulum")
     cfg = load_d1(EXP / "d1_subject3_case3.toml")
     table = rules.quantise(d1.constructed_knowledge(cfg), 12).astype(np.int16)
-    shadow = ShadowPlant(cfg, table)
-    try:
-        ref, trials = run_reference(cfg, rules.dequantise(table, 12), 2, shadow)
-    finally:
-        if shadow.fwc is not None:
-            shadow.fwc.close()
-    fwc = shadow.fwc
-    assert fwc is not None and all(done for _, done in trials)
-    i = first_mismatch(ref.sections, fwc.rec.sections)
-    assert i is None, f"section mismatch at tick {i}: reference {ref.sections[i:i + 3]}, firmware {fwc.rec.sections[i:i + 3]}"
-    assert ref.decisions == fwc.decisions()
-    check_outcomes(trials, fwc.records)
+    ref, trials, fwc = shadow_run(cfg, table, 2)
     dv = float(np.max(np.abs(np.array(ref.volts) - np.array(fwc.rec.volts))))
     print(f"\nshadow case 3: {len(ref.sections)} ticks, {len(ref.decisions)} decisions, "
           f"trials {[t.reason for t, _ in trials]}: max |V_ref - V_fw| = {dv:.4f} V")
@@ -356,18 +363,7 @@ def test_d1_shadow_parity_with_target_guard(p8m8):
     cfg = dataclasses.replace(p8m8, target_interval_m=(-0.5, 0.45))
     assert firmware_params(cfg)["d1_target_range"] != 0
     table = knowledge(cfg, "constructed")
-    shadow = ShadowPlant(cfg, table)
-    try:
-        ref, trials = run_reference(cfg, rules.dequantise(table, 12), 2, shadow)
-    finally:
-        if shadow.fwc is not None:
-            shadow.fwc.close()
-    fwc = shadow.fwc
-    assert fwc is not None and all(done for _, done in trials)
-    i = first_mismatch(ref.sections, fwc.rec.sections)
-    assert i is None, f"section mismatch at tick {i}: reference {ref.sections[i:i + 3]}, firmware {fwc.rec.sections[i:i + 3]}"
-    assert ref.decisions == fwc.decisions()
-    check_outcomes(trials, fwc.records)
+    ref, trials, fwc = shadow_run(cfg, table, 2)
     targets = [r.raw[8] / 1e4 for r in fwc.records]
     assert all(-0.5 - 1e-4 <= t <= 0.45 + 1e-4 for t in targets), targets
     assert any(abs(t - 0.45) < 1e-4 or abs(t + 0.5) < 1e-4 for t in targets), targets  # some were clipped
@@ -379,19 +375,7 @@ def test_d1_shadow_parity(p8m8, kind):
     """Same observations: identical sections and decisions tick by tick, commands within TOL_V."""
     cfg = p8m8
     table = knowledge(cfg, kind)
-    shadow = ShadowPlant(cfg, table)
-    try:
-        ref, trials = run_reference(cfg, rules.dequantise(table, 12), N_TRIALS, shadow)
-    finally:
-        if shadow.fwc is not None:
-            shadow.fwc.close()
-    fwc = shadow.fwc
-    assert fwc is not None
-    assert len(trials) == N_TRIALS and all(done for _, done in trials)
-    i = first_mismatch(ref.sections, fwc.rec.sections)
-    assert i is None, f"section mismatch at tick {i}: reference {ref.sections[i:i + 3]}, firmware {fwc.rec.sections[i:i + 3]}"
-    assert ref.decisions == fwc.decisions()
-    check_outcomes(trials, fwc.records)
+    ref, trials, fwc = shadow_run(cfg, table, N_TRIALS)
     dv = float(np.max(np.abs(np.array(ref.volts) - np.array(fwc.rec.volts))))
     reasons = [t.reason for t, _ in trials]
     print(f"\nshadow {kind}: {len(ref.sections)} ticks, {len(ref.decisions)} decisions, trials {reasons}: "
