@@ -373,32 +373,19 @@ class FirmwareClient:
             self._out += cobs_encode(raw + crc.to_bytes(2, "little"))
             self._out.append(0)
             self.flush()
-        want = tick & 0xFFFF
-        exps: list[M.ExperienceMsg] = []
-        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
-        while True:
-            while self._queue:
-                m = self._queue.popleft()
-                if isinstance(m, M.ExperienceMsg):
-                    exps.append(m)
-                elif isinstance(m, M.ActCartMsg):
-                    if m.tick != want:
-                        raise ProtocolError(f"lockstep: ACT_CART for tick {m.tick}, expected {want} (skipped or duplicated tick)")
-                    return m, exps
-                elif isinstance(m, M.ErrorMsg):
-                    raise FirmwareRefused(m, "HIL_CART")
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise LinkTimeoutError(f"lockstep: no ACT_CART for tick {want}")
-            self._pump(left)
+        return self._await_reply(tick & 0xFFFF, M.ActCartMsg, "HIL_CART", timeout)  # type: ignore[return-value]
 
     def step_hil(self, msg: M.Message, reply_type: type[M.Message], timeout: float | None = None,
                  *, flush: bool = True) -> tuple[M.Message, list[M.ExperienceMsg]]:
         """One lockstep tick of any design: sends the HIL sensor frame `msg` (its `tick` field is the tick
         number), returns the `reply_type` actuator frame echoing that tick and the experience records emitted
         during the tick. An actuator frame for another tick raises ProtocolError (skipped or duplicated tick)."""
-        want = msg.tick & 0xFFFF  # type: ignore[attr-defined]
         self.send(msg, flush=flush)
+        return self._await_reply(msg.tick & 0xFFFF, reply_type, msg.NAME, timeout)  # type: ignore[attr-defined]
+
+    def _await_reply(self, want: int, reply_type: type[M.Message], what: str,
+                     timeout: float | None) -> tuple[M.Message, list[M.ExperienceMsg]]:
+        """The `reply_type` frame echoing tick `want` and the experience records queued before it."""
         exps: list[M.ExperienceMsg] = []
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         while True:
@@ -412,7 +399,7 @@ class FirmwareClient:
                                             "(skipped or duplicated tick)")
                     return m, exps
                 elif isinstance(m, M.ErrorMsg):
-                    raise FirmwareRefused(m, msg.NAME)
+                    raise FirmwareRefused(m, what)
             left = deadline - time.monotonic()
             if left <= 0:
                 raise LinkTimeoutError(f"lockstep: no {reply_type.NAME} for tick {want}")
