@@ -132,7 +132,7 @@ def _open_link(firmware: str, pin: str | None):  # noqa: ANN202
     from mflc.link.client import open_firmware
 
     conn = connection(firmware)
-    local = conn.startswith(("native", "qemu", "faults:native", "faults:qemu"))
+    local = conn.startswith(("native", "inproc", "qemu", "faults:native", "faults:inproc", "faults:qemu"))
     old_affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     if local:
         pin_cpu(pin)  # the firmware process started next inherits the CPU
@@ -144,7 +144,7 @@ def _open_link(firmware: str, pin: str | None):  # noqa: ANN202
         raise
 
 
-def write_run(design: Any, fw: Any, prog: Any, summary: dict[str, Any], run_dir: Path) -> None:
+def write_run(design: Any, fw: Any, prog: Any, summary: dict[str, Any], run_dir: Path, figures: bool = True) -> None:
     """The run's outputs: knowledge, the tables as pushed and as read back from the firmware, trials, results,
     figures."""
     import zlib
@@ -163,14 +163,17 @@ def write_run(design: Any, fw: Any, prog: Any, summary: dict[str, Any], run_dir:
     summary["firmware_tables_crc32"] = crcs
     (run_dir / "trials.json").write_text(json.dumps(prog.trials))
     (run_dir / "results.json").write_text(json.dumps(summary, indent=2))
-    design.figures(prog, summary, run_dir)
+    if figures:
+        design.figures(prog, summary, run_dir)
 
 
 def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: int | None = None,
                  out: Path | None = None, resume: bool = False, checkpoint_every: int = 100,
                  progress: bool = True, quiet: bool = False, pin: str | None = None,
-                 overrides: Sequence[str] = ()) -> tuple[dict[str, Any], Path]:
-    """Trains one experiment end to end; returns its summary and the run directory."""
+                 overrides: Sequence[str] = (), callbacks: Sequence[Any] = (),
+                 figures: bool = True) -> tuple[dict[str, Any], Path]:
+    """Trains one experiment end to end; returns its summary and the run directory. ``callbacks`` are added to
+    the loop's (a sweep's progress reporter, mflc.sweep); ``figures=False`` writes no plots."""
     from mflc.training import CheckpointCallback, ProgressBar, Trainer
 
     design = _open_design(exp, seed, overrides)
@@ -183,7 +186,8 @@ def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: in
         if trials is not None:
             total = trials if total is None else min(total, trials)
         bar = ProgressBar(total, design.name, enabled=progress)
-        tr = Trainer(design, fw, callbacks=[bar, CheckpointCallback(ckpt, checkpoint_every)], max_trials=trials)
+        tr = Trainer(design, fw, callbacks=[bar, CheckpointCallback(ckpt, checkpoint_every), *callbacks],
+                     max_trials=trials)
         if resume and ckpt.exists():
             tr.load(ckpt)
             bar.bar.update(tr.prog.trial)
@@ -195,7 +199,7 @@ def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: in
         summary["link"] = fw.stats.as_dict()  # what the line did (protocol v2: retries, gaps, bad frames...)
         if hasattr(fw.t, "counts"):
             summary["faults"] = dict(fw.t.counts)  # what a fault injector (faults:...) did
-        write_run(design, fw, prog, summary, run_dir)
+        write_run(design, fw, prog, summary, run_dir, figures)
         if not quiet:
             print(design.headline(summary) if hasattr(design, "headline") else _headline(design, summary, wall))
             print(f"results: {run_dir / 'results.json'}")
@@ -223,6 +227,39 @@ def cmd_train(a: argparse.Namespace) -> int:
 
         print(f"report: {write_report(RUNS, Path(a.report))}")
     return 0
+
+
+def cmd_sweep(a: argparse.Namespace) -> int:
+    from mflc.sweep import parse_seeds, robustness_markdown, run_sweep
+
+    seeds = parse_seeds(a.seeds)
+    out = Path(a.out) if a.out else RUNS / "sweep"
+
+    def show(s: dict[str, Any]) -> None:
+        if not a.no_progress:
+            return
+        print(f"{s['experiment']} seed {s['seed']}: table CRC-32 0x{s.get('firmware_table_crc32', 0):08X}, "
+              f"{s['wall_time_s']:.1f} s", flush=True)
+
+    res = run_sweep(a.experiments, seeds, firmware=a.firmware,
+                    trials=a.trials, overrides=a.set, out=out, address=a.address, workers=a.workers,
+                    max_retries=a.retries, progress=not a.no_progress, on_result=show, figures=a.figures,
+                    command=_sweep_command(a))
+    print("\n".join(robustness_markdown(json.loads(Path(res.paths["json"]).read_text()))))
+    print(f"sweep: {res.paths['json']}, {res.paths['markdown']}")
+    return 0
+
+
+def _sweep_command(a: argparse.Namespace) -> str:
+    """The command line of a sweep, as the report quotes it."""
+    words = ["mflc", "sweep", *a.experiments, "--seeds", a.seeds]
+    for opt in ("firmware", "address", "workers", "trials"):
+        v = getattr(a, opt)
+        if v is not None and not (opt == "firmware" and v == "native"):
+            words += [f"--{opt}", str(v)]
+    for kv in a.set:
+        words += ["--set", kv]
+    return " ".join(words)
 
 
 def cmd_eval(a: argparse.Namespace) -> int:
@@ -353,6 +390,21 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a key of the experiment file (TOML value), e.g. schedule.trials_per_target=20")
     t.set_defaults(func=cmd_train)
+
+    sw = sub.add_parser("sweep", help="train experiments over many seeds on Ray: the robustness table")
+    sw.add_argument("experiments", nargs="+", metavar="EXP")
+    sw.add_argument("--seeds", required=True, help="seeds: A-B (inclusive), A,B,C or a mix (1-4,9)")
+    sw.add_argument("--firmware", default="native", help="native (default) | qemu: each task starts its own")
+    sw.add_argument("--address", help="a running Ray cluster: auto (started with 'ray start' here) | HOST:PORT "
+                                      "(default: a local Ray started for this sweep)")
+    sw.add_argument("--workers", type=int, help="local Ray: parallel tasks (default: the number of CPUs)")
+    sw.add_argument("--trials", type=int, help="stop each run after this many trials (default: the schedule)")
+    sw.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key of every experiment")
+    sw.add_argument("--retries", type=int, default=3, help="attempts after a failed or killed task (default 3)")
+    sw.add_argument("--out", help="sweep directory (default runs/sweep): run directories, sweep.json, sweep.md")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar; a line per finished run instead")
+    sw.add_argument("--figures", action="store_true", help="also plot each run's figures (seconds per run)")
+    sw.set_defaults(func=cmd_sweep)
 
     e = sub.add_parser("eval", help="evaluate a saved knowledge greedily")
     e.add_argument("experiment")

@@ -1,0 +1,134 @@
+"""Seed sweeps on Ray (mflc sweep): 2 experiments x 4 seeds on a local Ray of 2 workers, one worker killed
+mid-task, the task retried with the identical result; the robustness table; bad seed specifications.
+
+A short schedule (--trials) keeps it under a couple of minutes here: most of that is Ray starting its processes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, build_dir, need
+from mflc.errors import ConfigError
+from mflc.sweep import deterministic_part, parse_seeds, robustness
+
+EXPS = ["d1_subject2_p8m8", "d2_lean_rapid_position"]
+SEEDS = [1, 2, 3, 4]
+TRIALS = 6
+VICTIM = ("d1_subject2_p8m8", 3)  # the task whose worker is killed
+
+
+def _kill_when_running(run_dir: Path, killed: dict, stop: threading.Event) -> None:
+    """SIGKILLs the Ray worker process running the task of run_dir once it is under way (task.json written,
+    results.json not yet)."""
+    task, results = run_dir / "task.json", run_dir / "results.json"
+    while not stop.is_set():
+        if task.exists() and not results.exists():
+            try:
+                pid = json.loads(task.read_text())["pid"]
+            except (ValueError, KeyError, OSError):
+                time.sleep(0.02)
+                continue
+            time.sleep(0.3)  # into the run: the firmware started, trials under way
+            if results.exists():
+                return
+            os.kill(pid, signal.SIGKILL)
+            killed["pid"] = pid
+            return
+        time.sleep(0.02)
+
+
+@pytest.mark.native
+def test_sweep_on_local_ray_survives_a_killed_worker(tmp_path: Path) -> None:
+    need(build_dir("native") / "mflc_fw", "native firmware")
+    out = tmp_path / "sweep"
+    victim_dir = out / VICTIM[0] / f"seed-{VICTIM[1]}" / "native"
+    killed: dict = {}
+    stop = threading.Event()
+    killer = threading.Thread(target=_kill_when_running, args=(victim_dir, killed, stop), daemon=True)
+    killer.start()
+    try:
+        r = subprocess.run([sys.executable, "-m", "mflc.cli", "sweep", *EXPS, "--seeds", "1-4", "--workers", "2",
+                            "--trials", str(TRIALS), "--out", str(out), "--no-progress"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=600)
+    finally:
+        stop.set()
+        killer.join()
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "pid" in killed, "the victim's worker was never seen running"
+    doc = json.loads((out / "sweep.json").read_text())
+
+    # every (experiment, seed) ran, in Ray workers (not this process, not one process for all)
+    assert sorted((t["experiment"], t["seed"]) for t in doc["tasks"]) == sorted((e, s) for e in EXPS for s in SEEDS)
+    pids = {t["worker"]["pid"] for t in doc["tasks"]}
+    assert os.getpid() not in pids and len(pids) >= 2 and doc["workers"] == 2
+    # the killed task was retried on another worker process
+    assert doc["retries"] >= 1
+    victim = next(t for t in doc["tasks"] if (t["experiment"], t["seed"]) == VICTIM)
+    assert victim["attempt"] >= 2 and victim["worker"]["pid"] != killed["pid"]
+    assert all(t["attempt"] == 1 for t in doc["tasks"] if t is not victim)
+    res = json.loads((victim_dir / "results.json").read_text())
+
+    # ... with the result of an uninterrupted run of the same task outside Ray
+    ref = tmp_path / "ref"
+    r = subprocess.run([sys.executable, "-m", "mflc.cli", "train", VICTIM[0], "--seed", str(VICTIM[1]), "--trials",
+                        str(TRIALS), "--out", str(ref), "--no-progress"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    want = json.loads((ref / "results.json").read_text())
+    assert deterministic_part(res) == deterministic_part(want)
+    assert np.array_equal(np.load(victim_dir / "firmware_table.npy"), np.load(ref / "firmware_table.npy"))
+    assert (victim_dir / "trials.json").read_text() == (ref / "trials.json").read_text()
+
+    # the robustness table: per experiment its seeds, the seeds passing each target, medians and spreads
+    for exp in EXPS:
+        row = doc["table"][exp]
+        assert row["seeds"] == SEEDS
+        assert row["passing"] and all(set(p) <= set(SEEDS) for p in row["passing"].values())
+        assert set(row["passing_all"]) == set.intersection(*(set(p) for p in row["passing"].values()))
+        assert all(st["n"] <= len(SEEDS) for st in row["figures"].values())
+        assert row["figures"]["wall_time_s"]["n"] == len(SEEDS)
+        # different seeds learn different tables (the seed reaches the firmware's policy and the plant)
+        assert len(set(row["table_crc32"].values())) > 1
+    md = (out / "sweep.md").read_text()
+    assert "## Robustness over seeds" in md and all(f"### {e}" in md for e in EXPS)
+    assert doc["table"][VICTIM[0]]["figures"]["trials"]["median"] == TRIALS
+
+
+def test_seed_specifications() -> None:
+    assert parse_seeds("1-4") == [1, 2, 3, 4]
+    assert parse_seeds("1-3,9") == [1, 2, 3, 9]
+    assert parse_seeds("7") == [7]
+    for bad, why in (("4-1", "ends before"), ("a-b", "not a seed"), ("1-3,2", "twice"), ("", "not a seed")):
+        with pytest.raises(ConfigError, match=why):
+            parse_seeds(bad)
+
+
+def test_robustness_counts_the_seeds_that_meet_each_target() -> None:
+    def d1(seed: int, greedy: float, viol: int) -> dict:
+        return {"experiment": "e", "design": "D1", "seed": seed, "success_rate_greedy": greedy,
+                "constraint_violations_greedy": viol, "success_rate_first_window": 0.5, "trials": 10,
+                "wall_time_s": float(seed), "firmware_table_crc32": seed}
+
+    t = robustness([d1(1, 1.0, 0), d1(2, 0.9, 0), d1(3, 0.99, 2), d1(4, 0.96, 0)])["e"]
+    assert t["passing"] == {"greedy success >= 95%": [1, 3, 4], "0 greedy constraint violations": [1, 2, 4]}
+    assert t["passing_all"] == [1, 4]
+    assert t["figures"]["success_rate_greedy"]["median"] == pytest.approx(0.975)
+    assert (t["figures"]["wall_time_s"]["min"], t["figures"]["wall_time_s"]["max"]) == (1.0, 4.0)
+
+
+def test_sweep_refuses_a_board_connection() -> None:
+    from mflc.sweep import run_sweep
+
+    with pytest.raises(ConfigError, match="native, inproc or qemu"):
+        run_sweep(["d1_subject2_p8m8"], [1], firmware="/dev/ttyACM0")
