@@ -73,6 +73,7 @@ set(MFLC_FIRMWARE_DIR ${MFLC_FW_DIR}) # the name tests/c uses
 
 if(MFLC_PORT STREQUAL "posix")
   add_compile_definitions(MFLC_PORT_POSIX=1)
+  set(CMAKE_POSITION_INDEPENDENT_CODE ON) # the core also links into the in-process library (mflc_fw_inproc)
   if(MFLC_SANITIZE)
     add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=all)
     add_link_options(-fsanitize=address,undefined)
@@ -161,6 +162,16 @@ endfunction()
 
 mflc_add_firmware(mflc_fw ${MFLC_APP_SOURCES})
 mflc_add_firmware(mflc_selftest ${MFLC_FW_DIR}/app/selftest.c)
+
+# ---- the same application as a shared library inside the host process (connection "inproc",
+# port/inproc/port_inproc.c): posix builds without sanitizers (a sanitized .so cannot load into Python) ----
+if(MFLC_PORT STREQUAL "posix" AND NOT MFLC_SANITIZE AND MFLC_HAVE_CORE AND EXISTS ${MFLC_FW_DIR}/app/app.c)
+  add_library(mflc_fw_inproc SHARED ${MFLC_APP_SOURCES} port/inproc/port_inproc.c)
+  target_include_directories(mflc_fw_inproc PRIVATE ${MFLC_FW_DIR}/app)
+  target_link_libraries(mflc_fw_inproc PRIVATE mflc_core)
+  set_target_properties(mflc_fw_inproc PROPERTIES C_VISIBILITY_PRESET hidden)
+  target_link_options(mflc_fw_inproc PRIVATE -Wl,--exclude-libs,ALL) # only the mflc_inproc_* API
+endif()
 
 # ---- host C unit tests (tests/c at the repository root) ----
 if(MFLC_BUILD_TESTS)

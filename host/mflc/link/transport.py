@@ -3,6 +3,7 @@
 | connection string | transport |
 |---|---|
 | ``native`` / ``native:PATH`` | start the native firmware process (build/native/mflc_fw) on a pipe |
+| ``inproc`` / ``inproc:PATH`` | the native firmware's application as a library in this process (mflc.link.inproc): no process switch per tick |
 | ``qemu`` / ``qemu:ELF`` | start the STM32F405 image in qemu-system-arm (netduinoplus2) on a unix socket |
 | ``/dev/ttyACM0``, ``COM3``, ``serial:/dev/ttyUSB0?baud=921600`` | a serial device (pyserial) |
 | ``socket://HOST:PORT``, ``rfc2217://...``, ``loop://`` | any pyserial URL |
@@ -204,6 +205,10 @@ def open_transport(conn: str, **kw: Any) -> Transport:
             return ProcessTransport(NativeFirmware(binary=path, pin_cpu=kw.get("pin_cpu")))
         except (FirmwareError, OSError) as e:
             raise LinkError(f"cannot start the native firmware: {e}") from e
+    if conn == "inproc" or conn.startswith("inproc:"):
+        from mflc.link.inproc import InprocTransport
+
+        return InprocTransport(conn.split(":", 1)[1] if ":" in conn else None)
     if conn == "qemu" or conn.startswith("qemu:"):
         from mflc.link.firmware_proc import FirmwareError, QemuFirmware
 
@@ -238,5 +243,5 @@ def open_transport(conn: str, **kw: Any) -> Transport:
         if conn.startswith("/dev/") and not os.path.exists(conn):
             raise LinkError(f"no such device: {conn} (is the board plugged in? ls /dev/ttyACM* /dev/ttyUSB*)")
         return SerialTransport(conn, baudrate=int(kw.get("baudrate", 115200)))
-    raise LinkError(f"unknown connection string {conn!r}: use native, qemu, a device path, a pyserial URL, "
+    raise LinkError(f"unknown connection string {conn!r}: use native, inproc, qemu, a device path, a pyserial URL, "
                     "pty:PATH or can:INTERFACE:CHANNEL")
