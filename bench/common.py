@@ -78,6 +78,35 @@ def result(what: str, value, unit: str, on: str, **extra) -> dict:
     return r
 
 
+def cartpole_rate(seconds: float = 1.0, repeats: int = 3, cpu: bool = False) -> float:
+    """The reference rate: Gymnasium's CartPole-v1, unwrapped, bare ``step`` calls per second (median of
+    ``repeats`` runs of ``seconds`` each, in this process: on the same core as what is measured beside it). The
+    machines vary 2-3x from one minute to the next; a figure divided by this rate says how a tick compares with
+    a bare Python plant step, which varies much less. ``cpu=True``: steps per CPU second of this process
+    (``time.process_time``) instead of per wall second: on a machine shared with other work, the figure its load
+    moves least."""
+    import gymnasium as gym
+
+    env = gym.make("CartPole-v1").unwrapped
+    rates = []
+    clock = time.process_time if cpu else time.perf_counter
+    for _ in range(repeats):
+        env.reset(seed=1)
+        n, t0 = 0, clock()
+        while True:
+            for _ in range(1000):
+                _, _, term, _, _ = env.step(n & 1)
+                n += 1
+                if term:
+                    env.reset()
+            dt = clock() - t0
+            if dt >= seconds:
+                break
+        rates.append(n / dt)
+    env.close()
+    return statistics.median(rates)
+
+
 def median(xs):
     return statistics.median(xs) if xs else None
 
@@ -85,7 +114,7 @@ def median(xs):
 def print_results(results: list[dict]) -> None:
     for r in results:
         v = r["value"]
-        vs = f"{v:,.1f}" if isinstance(v, float) else f"{v:,}" if isinstance(v, int) else str(v)
+        vs = f"{v:.3f}" if r["unit"] == "ratio" else f"{v:,.1f}" if isinstance(v, float) else f"{v:,}" if isinstance(v, int) else str(v)
         print(f"  {r['on']:>14}  {r['what']:<58} {vs:>14} {r['unit']}")
 
 

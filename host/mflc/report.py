@@ -92,6 +92,16 @@ def lean_rows(res: list[dict[str, Any]], out: Path) -> list[str]:
     return lines
 
 
+def sweep_rows(runs: Path) -> list[str]:
+    """The robustness table of every sweep under the runs directory (``mflc sweep``: runs/sweep/sweep.json)."""
+    from mflc.sweep import robustness_markdown
+
+    lines: list[str] = []
+    for p in sorted([*runs.glob("sweep.json"), *runs.glob("*/sweep.json")]):
+        lines += robustness_markdown(json.loads(p.read_text()))
+    return lines
+
+
 def write_report(runs: Path, out: Path) -> Path:
     everything = collect(runs)
     lean = [s for s in everything if s.get("design") == "D2_LEAN"]
@@ -128,6 +138,7 @@ def write_report(runs: Path, out: Path) -> Path:
               "spring term, so tight direct constraints (P4M4, P2M6) and the tip areas are where the learned "
               "substitute-target controller is expected to differ.", ""]
     lines += lean_rows(lean, out)
+    lines += sweep_rows(runs)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
     return out

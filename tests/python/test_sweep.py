@@ -132,3 +132,19 @@ def test_sweep_refuses_a_board_connection() -> None:
 
     with pytest.raises(ConfigError, match="native, inproc or qemu"):
         run_sweep(["d1_subject2_p8m8"], [1], firmware="/dev/ttyACM0")
+
+
+def test_report_includes_the_robustness_table(tmp_path: Path) -> None:
+    from mflc.report import write_report
+    from mflc.sweep import robustness
+
+    s = [{"experiment": "d1_subject2_p8m8", "design": "D1", "seed": k, "success_rate_greedy": 1.0,
+          "constraint_violations_greedy": 0 if k != 2 else 1, "trials": 5, "wall_time_s": 1.0,
+          "firmware_table_crc32": k} for k in (1, 2)]
+    doc = {"command": "mflc sweep d1_subject2_p8m8 --seeds 1-2", "firmware": "native", "workers": 2,
+           "wall_time_s": 3.0, "retries": 0, "tasks": s, "table": robustness(s)}
+    (tmp_path / "sweep").mkdir()
+    (tmp_path / "sweep" / "sweep.json").write_text(json.dumps(doc))
+    md = write_report(tmp_path, tmp_path / "REPORT.md").read_text()
+    assert "## Robustness over seeds" in md and "`mflc sweep d1_subject2_p8m8 --seeds 1-2`" in md
+    assert "| 0 greedy constraint violations | 1 / 2 | 1 |" in md
