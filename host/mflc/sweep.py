@@ -96,11 +96,9 @@ def run_task(task: SweepTask, progress: Any = None) -> dict[str, Any]:
     (run_dir / "task.json").write_text(json.dumps({"task": asdict(task), "pid": os.getpid(),
                                                    "host": socket.gethostname(), "started": time.time()}))
     callbacks: list[Any] = []
-    attempt = 1
     if progress is not None:
-        import ray
-
-        attempt = ray.get(progress.start.remote(task.key))
+        # told, never waited for: a task blocked in ray.get gives its CPU back to Ray, which then starts another
+        progress.start.remote(task.key)
         class _Report(Callback):
             def on_trial(self, trainer: Any, record: dict[str, Any]) -> None:
                 progress.report.remote(task.key, trainer.prog.trial)
@@ -116,7 +114,6 @@ def run_task(task: SweepTask, progress: Any = None) -> dict[str, Any]:
                               figures=task.figures)
     summary["run_dir"] = str(run_dir)
     summary["worker"] = {"pid": os.getpid(), "host": socket.gethostname()}
-    summary["attempt"] = attempt
     return summary
 
 
@@ -276,9 +273,10 @@ def _init_ray(address: str | None, workers: int | None) -> Any:
         kw["address"] = address
     # a loaded machine starts Ray's Python agents slowly: the raylet's default wait for them (seconds) is too short
     os.environ.setdefault("RAY_agent_register_timeout_ms", "120000")
-    # Ray runs its workers at nice 15 by default: on a shared machine they then starve behind everything else.
-    # The tasks run at this process's priority instead (`nice -n 5 mflc sweep ...` is honoured)
-    os.environ.setdefault("RAY_worker_niceness", str(os.nice(0)))
+    # Ray runs its workers 15 nice levels below the raylet by default: on a shared machine they then starve behind
+    # everything else. The tasks run at this process's priority instead (an increment of 0 over the raylet, which
+    # inherits ours: `nice -n 5 mflc sweep ...` is honoured)
+    os.environ.setdefault("RAY_worker_niceness", "0")
     for attempt in (1, 2):
         try:
             ray.init(**kw)
@@ -342,11 +340,13 @@ def _sweep(ray: Any, tasks: list[SweepTask], experiments: Sequence[str], seeds: 
             self.done: dict[str, int] = {}
             self.attempts: dict[str, int] = {}
 
-        def start(self, key: str) -> int:
-            """A task's attempt begins (a retry starts over from trial 0); returns its number, from 1."""
+        def start(self, key: str) -> None:
+            """A task's attempt begins (a retry starts over from trial 0)."""
             self.attempts[key] = self.attempts.get(key, 0) + 1
             self.done[key] = 0
-            return self.attempts[key]
+
+        def attempts_of(self) -> dict[str, int]:
+            return dict(self.attempts)
 
         def report(self, key: str, trials_done: int) -> None:
             self.done[key] = trials_done
@@ -388,6 +388,9 @@ def _sweep(ray: Any, tasks: list[SweepTask], experiments: Sequence[str], seeds: 
             ray.cancel(ref, force=True)
     wall = time.perf_counter() - t0
     retries = int(ray.get(prog.retries.remote()))
+    attempts = ray.get(prog.attempts_of.remote())
+    for s in summaries:
+        s["attempt"] = attempts.get(f"{s['experiment']}/seed-{s['seed']}", 1)
     summaries.sort(key=lambda s: (experiments.index(s["experiment"]) if s["experiment"] in experiments else 0,
                                   s["seed"]))
     table = robustness(summaries)
