@@ -241,7 +241,8 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         print(f"{s['experiment']} seed {s['seed']}: table CRC-32 0x{s.get('firmware_table_crc32', 0):08X}, "
               f"{s['wall_time_s']:.1f} s", flush=True)
 
-    res = run_sweep(a.experiments, seeds, firmware=a.firmware,
+    res = run_sweep(a.experiments, seeds, runner=run_training, open_design=_open_design, slug=run_slug(a.firmware),
+                    firmware=a.firmware,
                     trials=a.trials, overrides=a.set, out=out, address=a.address, workers=a.workers,
                     max_retries=a.retries, progress=not a.no_progress, on_result=show, figures=a.figures,
                     command=_sweep_command(a))

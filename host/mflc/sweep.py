@@ -2,7 +2,7 @@
 
     mflc sweep d1_subject2_p8m8 d1_subject3_case3 --seeds 1-8 [--firmware native|qemu] [--address auto|HOST:PORT]
 
-Each task runs :func:`mflc.cli.run_training` (the one training loop, the rig, a firmware process of its own:
+Each task runs the CLI's ``run_training`` (handed in as ``runner``: the one training loop, the rig, a firmware process of its own:
 the native process or the STM32F405 image in QEMU) in a Ray worker and returns the run's summary. Local Ray
 (``ray.init`` with ``--workers`` CPUs, default all of this machine's) needs no set-up; ``--address`` joins a
 running cluster (``auto``: the one ``ray start`` made on this machine; ``HOST:PORT``: its head node), whose nodes
@@ -67,6 +67,7 @@ class SweepTask:
     trials: int | None = None
     overrides: tuple[str, ...] = ()
     out: str = "runs/sweep"  # run directory root on the node that runs the task
+    slug: str = "native"  # the firmware's run-directory name (mflc.cli.run_slug)
     figures: bool = False  # plot each run's figures (matplotlib: seconds per run)
 
     @property
@@ -74,13 +75,12 @@ class SweepTask:
         return f"{self.experiment}/seed-{self.seed}"
 
     def run_dir(self) -> Path:
-        from mflc.cli import run_slug
-
-        return Path(self.out) / self.experiment / f"seed-{self.seed}" / run_slug(self.firmware)
+        return Path(self.out) / self.experiment / f"seed-{self.seed}" / self.slug
 
 
-def run_task(task: SweepTask, progress: Any = None) -> dict[str, Any]:
-    """Runs one task here (in a Ray worker, or in this process): the run's summary, plus where it ran.
+def run_task(task: SweepTask, runner: Callable[..., tuple[dict[str, Any], Path]], progress: Any = None) -> dict[str, Any]:
+    """Runs one task here (in a Ray worker, or in this process) with ``runner`` (``mflc.cli.run_training``): the
+    run's summary, plus where it ran.
 
     ``progress``: a Ray actor handle with ``report(key, trials_done)``, told at each trial's end (optional).
     The run directory gets ``task.json`` at the start (process id, host, start time): what a person or a
@@ -88,7 +88,6 @@ def run_task(task: SweepTask, progress: Any = None) -> dict[str, Any]:
     """
     import socket
 
-    from mflc.cli import run_training
     from mflc.training import Callback
 
     run_dir = task.run_dir()
@@ -109,7 +108,7 @@ def run_task(task: SweepTask, progress: Any = None) -> dict[str, Any]:
     ckpt = run_dir / "checkpoint.npz"
     if ckpt.exists():
         ckpt.unlink()
-    summary, _ = run_training(task.experiment, task.firmware, trials=task.trials, seed=task.seed, out=run_dir,
+    summary, _ = runner(task.experiment, task.firmware, trials=task.trials, seed=task.seed, out=run_dir,
                               progress=False, quiet=True, pin="auto", overrides=task.overrides, callbacks=callbacks,
                               figures=task.figures)
     summary["run_dir"] = str(run_dir)
@@ -290,14 +289,16 @@ def _init_ray(address: str | None, workers: int | None) -> Any:
     return ray
 
 
-def run_sweep(experiments: Sequence[str], seeds: Sequence[int], *, firmware: str = "native",
+def run_sweep(experiments: Sequence[str], seeds: Sequence[int], *, runner: Callable[..., tuple[dict[str, Any], Path]],
+              open_design: Callable[[str, int, Sequence[str]], Any], slug: str = "native", firmware: str = "native",
               trials: int | None = None, overrides: Sequence[str] = (), out: Path = Path("runs/sweep"),
               address: str | None = None, workers: int | None = None, max_retries: int = 3,
               progress: bool = True, on_result: Callable[[dict[str, Any]], None] | None = None,
               command: str = "", figures: bool = False) -> SweepResult:
     """Runs every (experiment, seed) as a Ray task and gathers the robustness table (written to
-    ``out/sweep.json`` and ``out/sweep.md``)."""
-    from mflc.cli import _open_design
+    ``out/sweep.json`` and ``out/sweep.md``). ``runner`` trains one run (``mflc.cli.run_training``),
+    ``open_design(experiment, seed, overrides)`` checks an experiment and returns its adapter (the CLI's), ``slug``
+    names the firmware's run directories."""
 
     if not experiments:
         raise ConfigError("mflc sweep: no experiment given")
@@ -307,14 +308,15 @@ def run_sweep(experiments: Sequence[str], seeds: Sequence[int], *, firmware: str
         raise ConfigError(f"mflc sweep --firmware {firmware}: each task starts a firmware of its own, so a sweep "
                           "runs on native, inproc or qemu (a board's connection string is one firmware: use mflc train)")
     for exp in experiments:  # a bad file or override fails here, before any worker starts
-        _open_design(exp, seeds[0], overrides)
+        open_design(exp, seeds[0], overrides)
     out = Path(out).resolve()
-    tasks = [SweepTask(e, s, firmware, trials, tuple(overrides), str(out), figures) for e in experiments for s in seeds]
+    tasks = [SweepTask(e, s, firmware, trials, tuple(overrides), str(out), slug, figures) for e in experiments
+             for s in seeds]
 
     started_here = not _ray_running()
     ray = _init_ray(address, workers)
     try:
-        return _sweep(ray, tasks, experiments, seeds, firmware=firmware, trials=trials, overrides=overrides, out=out,
+        return _sweep(ray, tasks, experiments, seeds, runner=runner, open_design=open_design, firmware=firmware, trials=trials, overrides=overrides, out=out,
                       max_retries=max_retries, progress=progress, on_result=on_result, command=command)
     finally:
         if started_here:
@@ -329,7 +331,8 @@ def _ray_running() -> bool:
     return bool(ray.is_initialized())
 
 
-def _sweep(ray: Any, tasks: list[SweepTask], experiments: Sequence[str], seeds: Sequence[int], *, firmware: str,
+def _sweep(ray: Any, tasks: list[SweepTask], experiments: Sequence[str], seeds: Sequence[int], *,
+           runner: Callable[..., Any], open_design: Callable[..., Any], firmware: str,
            trials: int | None, overrides: Sequence[str], out: Path, max_retries: int, progress: bool,
            on_result: Callable[[dict[str, Any]], None] | None, command: str) -> SweepResult:
     n_workers = int(ray.cluster_resources().get("CPU", 1))
@@ -360,8 +363,8 @@ def _sweep(ray: Any, tasks: list[SweepTask], experiments: Sequence[str], seeds: 
     remote_task = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=True)(run_task)
     prog = Progress.remote()
     t0 = time.perf_counter()
-    pending = {remote_task.remote(t, prog): t for t in tasks}
-    total = _total_trials(tasks)
+    pending = {remote_task.remote(t, runner, prog): t for t in tasks}
+    total = _total_trials(tasks, open_design)
     from tqdm import tqdm
 
     bar = tqdm(total=total, desc=f"sweep {len(tasks)} runs", unit="trial", disable=not progress, dynamic_ncols=True)
@@ -409,12 +412,10 @@ def _sweep(ray: Any, tasks: list[SweepTask], experiments: Sequence[str], seeds: 
     return res
 
 
-def _total_trials(tasks: Sequence[SweepTask]) -> int | None:
-    from mflc.cli import _open_design
-
+def _total_trials(tasks: Sequence[SweepTask], open_design: Callable[..., Any]) -> int | None:
     total = 0
     for t in tasks:
-        n = _open_design(t.experiment, t.seed, t.overrides).total_trials()
+        n = open_design(t.experiment, t.seed, t.overrides).total_trials()
         if n is None and t.trials is None:
             return None  # a time-based schedule: the number of trials is known only at its end
         total += t.trials if n is None else (n if t.trials is None else min(n, t.trials))

@@ -128,10 +128,11 @@ def test_robustness_counts_the_seeds_that_meet_each_target() -> None:
 
 
 def test_sweep_refuses_a_board_connection() -> None:
+    from mflc.cli import _open_design, run_training
     from mflc.sweep import run_sweep
 
     with pytest.raises(ConfigError, match="native, inproc or qemu"):
-        run_sweep(["d1_subject2_p8m8"], [1], firmware="/dev/ttyACM0")
+        run_sweep(["d1_subject2_p8m8"], [1], runner=run_training, open_design=_open_design, firmware="/dev/ttyACM0")
 
 
 def test_report_includes_the_robustness_table(tmp_path: Path) -> None:
