@@ -270,6 +270,26 @@ size_t port_link_read(uint8_t *buf, size_t cap)
     return 0;
 }
 
+/* port_link_peek(): one read() into a buffer, handed out until consumed */
+static uint8_t peek_buf[4096];
+static size_t peek_len, peek_off;
+
+size_t port_link_peek(const uint8_t **data)
+{
+    if (peek_off == peek_len) {
+        peek_off = peek_len = 0;
+        peek_len = port_link_read(peek_buf, sizeof peek_buf);
+    }
+    *data = peek_buf + peek_off;
+    return peek_len - peek_off;
+}
+
+void port_link_consume(size_t n)
+{
+    size_t left = peek_len - peek_off;
+    peek_off += n < left ? n : left;
+}
+
 void port_link_write(const uint8_t *buf, size_t len)
 {
     while (len > 0) {
@@ -313,6 +333,32 @@ void port_idle(void)
     struct timespec ts = {.tv_sec = (time_t)(wait / NS_PER_S), .tv_nsec = (long)(wait % NS_PER_S)};
     struct pollfd p = {.fd = link_in, .events = POLLIN};
     (void)ppoll(&p, 1, &ts, NULL); /* returns on data, EOF/hang-up, the tick deadline or a signal */
+}
+
+void port_link_errors(uint32_t *overruns, uint32_t *framing)
+{
+    *overruns = 0; /* a byte stream without a UART: nothing is lost below the application */
+    *framing = 0;
+}
+
+void port_watchdog_feed(void)
+{
+    /* no watchdog: a hung process is the supervisor's business (the harness times it out) */
+}
+
+uint8_t port_reset_cause(void)
+{
+    return PORT_RESET_POWER_ON; /* every start of the process is a fresh start */
+}
+
+bool port_boot_report(unsigned index, uint8_t *severity, uint16_t *code, char *text, size_t cap)
+{
+    (void)index;
+    (void)severity;
+    (void)code;
+    (void)text;
+    (void)cap;
+    return false; /* nothing to report: a process starts clean */
 }
 
 uint8_t port_board(void)
