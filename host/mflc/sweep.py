@@ -316,8 +316,9 @@ def run_sweep(experiments: Sequence[str], seeds: Sequence[int], *, runner: Calla
     started_here = not _ray_running()
     ray = _init_ray(address, workers)
     try:
-        return _sweep(ray, tasks, experiments, seeds, runner=runner, open_design=open_design, firmware=firmware, trials=trials, overrides=overrides, out=out,
-                      max_retries=max_retries, progress=progress, on_result=on_result, command=command)
+        return _sweep(ray, tasks, experiments, seeds, runner=runner, open_design=open_design, firmware=firmware,
+                      trials=trials, overrides=overrides, out=out, max_retries=max_retries, progress=progress,
+                      on_result=on_result, command=command)
     finally:
         if started_here:
             ray.shutdown()

@@ -38,6 +38,34 @@ size_t port_link_read(uint8_t *buf, size_t cap)
     return 0; /* bytes arrive through mflc_inproc_feed */
 }
 
+size_t port_link_peek(const uint8_t **data)
+{
+    *data = NULL;
+    return 0; /* as port_link_read: the bytes are handed to app_feed directly */
+}
+
+void port_link_consume(size_t n) { (void)n; }
+
+void port_link_errors(uint32_t *overruns, uint32_t *framing)
+{
+    *overruns = 0; /* buffers in memory: nothing is lost below the application */
+    *framing = 0;
+}
+
+void port_watchdog_feed(void) {}
+
+uint8_t port_reset_cause(void) { return PORT_RESET_POWER_ON; /* every instance starts fresh, as a process */ }
+
+bool port_boot_report(unsigned index, uint8_t *severity, uint16_t *code, char *text, size_t cap)
+{
+    (void)index;
+    (void)severity;
+    (void)code;
+    (void)text;
+    (void)cap;
+    return false; /* nothing to report, as the POSIX port */
+}
+
 void port_link_write(const uint8_t *buf, size_t len)
 {
     inproc_t *h = cur;
