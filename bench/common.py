@@ -85,7 +85,7 @@ def median(xs):
 def print_results(results: list[dict]) -> None:
     for r in results:
         v = r["value"]
-        vs = f"{v:,.1f}" if isinstance(v, float) else f"{v:,}" if isinstance(v, int) else str(v)
+        vs = f"{v:.3f}" if r["unit"] == "ratio" else f"{v:,.1f}" if isinstance(v, float) else f"{v:,}" if isinstance(v, int) else str(v)
         print(f"  {r['on']:>14}  {r['what']:<58} {vs:>14} {r['unit']}")
 
 

@@ -8,7 +8,7 @@ Chapter 2 subject 1 takes about a minute natively and 6-8 minutes through QEMU o
 (27,550 simulated seconds) about 2 minutes natively. Measures, never fails on time.
 
     .venv/bin/python bench/training.py [--experiments d1_subject1_constructed d2_lean_rapid_position]
-                                       [--on native qemu] [--trials N]
+                                       [--on native inproc qemu] [--trials N]
 """
 
 from __future__ import annotations
@@ -33,7 +33,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--experiments", nargs="*", default=DEFAULT)
     ap.add_argument("--trials", type=int, default=None,
                     help="run only N trials and extrapolate the full schedule (default: the full schedule)")
-    ap.add_argument("--on", nargs="*", default=["native", "qemu"])
+    ap.add_argument("--on", nargs="*", default=["native", "inproc", "qemu"],
+                    help="firmware: native (process on a pipe), inproc (the same application in this process), qemu")
     a = ap.parse_args(argv)
     out: list[dict] = []
     cpu = sorted(os.sched_getaffinity(0))[-1]

@@ -152,7 +152,8 @@ def _open_link(firmware: str, pin: str | None):  # noqa: ANN202
     from mflc.link.client import open_firmware
 
     conn = connection(firmware)
-    local = conn.startswith(("native", "qemu", "faults:native", "faults:qemu", "can:slcan:native", "can:slcan:qemu"))
+    local = conn.startswith(("native", "inproc", "qemu", "faults:native", "faults:inproc", "faults:qemu",
+                             "can:slcan:native", "can:slcan:qemu"))
     old_affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     if local:
         pin_cpu(pin)  # the firmware process started next inherits the CPU
@@ -193,7 +194,8 @@ def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: in
                  overrides: Sequence[str] = (), callbacks: Sequence[Any] = (),
                  figures: bool = True) -> tuple[dict[str, Any], Path]:
     """Trains one experiment end to end; returns its summary and the run directory. ``callbacks`` are added to
-    the loop's (a MAVLink monitor, mflc.gcs); ``figures``: write the run's PNG figures."""
+    the loop's (a MAVLink monitor, mflc.gcs; a sweep's progress reporter, mflc.sweep); ``figures``: write the
+    run's PNG figures."""
     from mflc.training import CheckpointCallback, ProgressBar, Trainer
 
     design = _open_design(exp, seed, overrides)
@@ -270,6 +272,40 @@ def cmd_train(a: argparse.Namespace) -> int:
 
         print(f"report: {write_report(RUNS, Path(a.report))}")
     return 0
+
+
+def cmd_sweep(a: argparse.Namespace) -> int:
+    from mflc.sweep import parse_seeds, robustness_markdown, run_sweep
+
+    seeds = parse_seeds(a.seeds)
+    out = Path(a.out) if a.out else RUNS / "sweep"
+
+    def show(s: dict[str, Any]) -> None:
+        if not a.no_progress:
+            return
+        print(f"{s['experiment']} seed {s['seed']}: table CRC-32 0x{s.get('firmware_table_crc32', 0):08X}, "
+              f"{s['wall_time_s']:.1f} s", flush=True)
+
+    res = run_sweep(a.experiments, seeds, runner=run_training, open_design=_open_design, slug=run_slug(a.firmware),
+                    firmware=a.firmware,
+                    trials=a.trials, overrides=a.set, out=out, address=a.address, workers=a.workers,
+                    max_retries=a.retries, progress=not a.no_progress, on_result=show, figures=a.figures,
+                    command=_sweep_command(a))
+    print("\n".join(robustness_markdown(json.loads(Path(res.paths["json"]).read_text()))))
+    print(f"sweep: {res.paths['json']}, {res.paths['markdown']}")
+    return 0
+
+
+def _sweep_command(a: argparse.Namespace) -> str:
+    """The command line of a sweep, as the report quotes it."""
+    words = ["mflc", "sweep", *a.experiments, "--seeds", a.seeds]
+    for opt in ("firmware", "address", "workers", "trials"):
+        v = getattr(a, opt)
+        if v is not None and not (opt == "firmware" and v == "native"):
+            words += [f"--{opt}", str(v)]
+    for kv in a.set:
+        words += ["--set", kv]
+    return " ".join(words)
 
 
 def cmd_eval(a: argparse.Namespace) -> int:
@@ -390,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t = sub.add_parser("train", help="train an experiment through the firmware")
     t.add_argument("experiment")
-    t.add_argument("--firmware", default="native", help="native (default, simulated rig) | qemu | connection string")
+    t.add_argument("--firmware", default="native", help="native (default, simulated rig) | inproc | qemu | connection string")
     t.add_argument("--trials", type=int, help="stop after this many trials (default: the seed's schedule)")
     t.add_argument("--seed", type=int)
     t.add_argument("--out", help="run directory (default runs/<experiment>/<firmware>)")
@@ -415,6 +451,21 @@ def main(argv: list[str] | None = None) -> int:
                         "@FILE; unsigned parameter writes and commands are then refused")
     g.add_argument("--mavlink-tlog", metavar="PATH", help="write a telemetry log (.tlog) of the MAVLink traffic")
     t.set_defaults(func=cmd_train)
+
+    sw = sub.add_parser("sweep", help="train experiments over many seeds on Ray: the robustness table")
+    sw.add_argument("experiments", nargs="+", metavar="EXP")
+    sw.add_argument("--seeds", required=True, help="seeds: A-B (inclusive), A,B,C or a mix (1-4,9)")
+    sw.add_argument("--firmware", default="native", help="native (default) | qemu: each task starts its own")
+    sw.add_argument("--address", help="a running Ray cluster: auto (started with 'ray start' here) | HOST:PORT "
+                                      "(default: a local Ray started for this sweep)")
+    sw.add_argument("--workers", type=int, help="local Ray: parallel tasks (default: the number of CPUs)")
+    sw.add_argument("--trials", type=int, help="stop each run after this many trials (default: the schedule)")
+    sw.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key of every experiment")
+    sw.add_argument("--retries", type=int, default=3, help="attempts after a failed or killed task (default 3)")
+    sw.add_argument("--out", help="sweep directory (default runs/sweep): run directories, sweep.json, sweep.md")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar; a line per finished run instead")
+    sw.add_argument("--figures", action="store_true", help="also plot each run's figures (seconds per run)")
+    sw.set_defaults(func=cmd_sweep)
 
     e = sub.add_parser("eval", help="evaluate a saved knowledge greedily")
     e.add_argument("experiment")

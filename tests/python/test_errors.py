@@ -61,7 +61,7 @@ def test_bad_inputs_say_what_is_wrong_and_what_to_do(tmp_path: Path) -> None:
     from mflc.protocol import messages as M
     from mflc.training.callbacks import CheckpointCallback
 
-    with pytest.raises(LinkError, match="use native, qemu, a device path"):
+    with pytest.raises(LinkError, match="use native, inproc, qemu, a device path"):
         open_firmware("bogus")
     with pytest.raises(LinkError, match="MFLC_BUILD_NATIVE"):
         NativeFirmware(binary=tmp_path / "mflc_fw")
