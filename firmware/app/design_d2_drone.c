@@ -45,6 +45,7 @@ static int d2d_configure(app_t *a)
     d->cfg.renew_ticks = (uint32_t)P(D2D_RENEW);
     d->cfg.max_angle = lim;
     d->cfg.yaw_hold = P(D2D_YAW_HOLD);
+    d->cfg.pd_latch = P(D2D_PD_LATCH) != 0;
     return d2_drone_init(&d->ctrl, &d->cfg, app_from_raw(d->goal_mm[0], 1000), app_from_raw(d->goal_mm[1], 1000));
 }
 

@@ -323,6 +323,7 @@ typedef struct {
     uint32_t renew_ticks;      /* decision period in ticks, >= 1 */
     q16_t max_angle;           /* |roll|, |pitch| limit [rad] */
     q16_t yaw_hold;            /* yaw target in PD mode [rad] */
+    bool pd_latch;             /* once captured, PD mode until reset (no return to the learned control) */
 } d2_drone_config_t;
 
 /* Drone state. */
@@ -333,6 +334,7 @@ typedef struct {
     d2_attitude_t learned;     /* angles chosen by the knowledges */
     uint32_t ticks;            /* since the last decision */
     bool started;
+    bool captured;             /* entered the capture circle since the reset */
     uint8_t mode;
 } d2_drone_t;
 

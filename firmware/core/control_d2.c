@@ -116,6 +116,7 @@ void d2_drone_reset(d2_drone_t *c)
     c->learned.roll = c->learned.pitch = c->learned.yaw = 0;
     c->ticks = 0u;
     c->started = false;
+    c->captured = false;
     c->mode = D2_DRONE_LEARNED;
 }
 
@@ -134,6 +135,8 @@ int d2_drone_step(d2_drone_t *c, const d2_drone_sensors_t *s, d2_attitude_t *out
     if (ey < -(int64_t)INT32_MAX) ey = -(int64_t)INT32_MAX;
     uint64_t d2 = (uint64_t)(ex * ex) + (uint64_t)(ey * ey);
     bool near = d2 < (uint64_t)(r * r);
+    if (near) c->captured = true;
+    if (k->pd_latch && c->captured) near = true; /* latched: the PD keeps the vehicle once it was captured */
     int flags = 0;
     q16_t lim = k->max_angle;
     if (near) {

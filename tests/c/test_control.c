@@ -545,7 +545,7 @@ static void test_d2_drone(void)
 {
     d2_drone_t c;
     d2_drone_config_t cfg = {pdc(Q16_MILLI(200), Q16_MILLI(100), Q16_INT(1)), pdc(Q16_MILLI(-200), Q16_MILLI(-100), Q16_INT(1)),
-                             Q16_INT(1), 100, Q16_MILLI(250), 0};
+                             Q16_INT(1), 100, Q16_MILLI(250), 0, false};
     CHECK_EQ(d2_drone_init(&c, &cfg, Q16_INT(4), Q16_INT(6)), MFLC_OK);
     d2_drone_sensors_t s = {0, 0, Q16_INT(1), 0, 0, 0};
     d2_attitude_t a;
@@ -580,6 +580,20 @@ static void test_d2_drone(void)
     s.x = Q16_INT(-30000);             /* extreme distance: no overflow */
     s.y = Q16_INT(30000);
     CHECK_EQ(d2_drone_step(&c, &s, &a) & D2_DRONE_MODE_MASK, D2_DRONE_LEARNED);
+    /* pd_latch: once captured the PD keeps the vehicle, also outside the circle, until the reset */
+    cfg.pd_latch = true;
+    CHECK_EQ(d2_drone_init(&c, &cfg, Q16_INT(4), Q16_INT(6)), MFLC_OK);
+    s.x = 0;
+    s.y = 0;
+    CHECK_EQ(d2_drone_step(&c, &s, &a), D2_DRONE_LEARNED | D2_DRONE_FLAG_DECISION); /* not captured yet */
+    s.x = Q16_INT(4);
+    s.y = Q16_INT(6);
+    CHECK_EQ(d2_drone_step(&c, &s, &a), D2_DRONE_PD);
+    s.x = Q16_INT(6);                  /* overshoot 2 m beyond the circle: still the PD, towards the goal */
+    CHECK_EQ(d2_drone_step(&c, &s, &a), D2_DRONE_PD);
+    CHECK_EQ(a.pitch, Q16_MILLI(-250)); /* 0.2 rad/m x -2 m, clamped to max_angle */
+    d2_drone_reset(&c);                /* a new episode: learned control again */
+    CHECK_EQ(d2_drone_step(&c, &s, &a), D2_DRONE_LEARNED | D2_DRONE_FLAG_DECISION);
 }
 
 /* One decision from three knowledges (greedy): rows pick indices 7, 2, 5 -> 0.10, -0.15, 0.0 rad. */
@@ -587,7 +601,7 @@ static void test_d2_drone_decide(void)
 {
     d2_drone_t c;
     d2_drone_config_t cfg = {pdc(Q16_MILLI(200), 0, Q16_INT(1)), pdc(Q16_MILLI(200), 0, Q16_INT(1)), Q16_INT(1), 100,
-                             Q16_MILLI(250), 0};
+                             Q16_MILLI(250), 0, false};
     CHECK_EQ(d2_drone_init(&c, &cfg, 0, 0), MFLC_OK);
     policy_t p;
     policy_config_t pc = {POLICY_GREEDY, 0, 1, 1u, 1u};

@@ -121,6 +121,7 @@ const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT] = {
     {98u, MFLC_PARAM_Q16, 0u, 0, 98304, 16384, "d2d_max_angle"},
     {99u, MFLC_PARAM_Q16, 0u, -209715, 209715, 0, "d2d_yaw_hold"},
     {100u, MFLC_PARAM_Q16, 0u, 0, 65536, 32768, "d2d_thrust"},
+    {101u, MFLC_PARAM_U32, 0u, 0, 1, 0, "d2d_pd_latch"},
     {110u, MFLC_PARAM_Q16, 1u, -6553600, 6553600, -655360, "d3_g_min"},
     {111u, MFLC_PARAM_Q16, 1u, -6553600, 6553600, 655360, "d3_g_max"},
     {112u, MFLC_PARAM_Q16, 1u, 66, 6553600, 131072, "d3_g_step"},

@@ -17,7 +17,7 @@ extern "C" {
 #endif
 
 #define MFLC_PROTOCOL_VERSION 2u
-#define MFLC_SCHEMA_HASH 0x98D1BE3Fu
+#define MFLC_SCHEMA_HASH 0xC191B7E4u
 #define MFLC_MAX_PAYLOAD 520u
 #define MFLC_TABLE_CHUNK_SIZE 512u
 #define MFLC_TABLE_GRANULE 32u
@@ -639,6 +639,7 @@ enum mflc_param_type { MFLC_PARAM_I32 = 0, MFLC_PARAM_Q16 = 1, MFLC_PARAM_U32 = 
 #define MFLC_PARAM_D2D_MAX_ANGLE 98u /* D2 drone: |roll|, |pitch|, |yaw| target limit [rad] */
 #define MFLC_PARAM_D2D_YAW_HOLD 99u /* D2 drone: yaw target in PD mode and failsafe [rad] */
 #define MFLC_PARAM_D2D_THRUST 100u /* D2 drone: collective thrust of ACT_DRONE (0..1; 0.5 hover, the vehicle holds z = 1 m) */
+#define MFLC_PARAM_D2D_PD_LATCH 101u /* D2 drone: 1 = once inside d2d_capture the PD keeps the vehicle until the episode ends (no learned decisions after the capture); 0 = the learned control takes over again outside the circle */
 #define MFLC_PARAM_D3_G_MIN 110u /* D3 goal agent state axis dG: first grid point [m] (Table 4.2) */
 #define MFLC_PARAM_D3_G_MAX 111u /* D3 state axis dG: last grid point [m] */
 #define MFLC_PARAM_D3_G_STEP 112u /* D3 state axis dG: grid step [m] */
@@ -653,7 +654,7 @@ enum mflc_param_type { MFLC_PARAM_I32 = 0, MFLC_PARAM_Q16 = 1, MFLC_PARAM_U32 = 
 #define MFLC_PARAM_D3_TR_STEP 121u /* D3 action axis travel: grid step [m] */
 #define MFLC_PARAM_D3_GOAL_RADIUS 122u /* D3: EXPERIENCE success bit when goal_dist <= goal_radius [m] */
 #define MFLC_PARAM_D3_STATE_DIMS 123u /* D3 agent states: 1 signed distances dG, dO (11 / 9 states); 2 the seed's {dX, dY} in the robot frame (forward, left: 121 / 81 states) */
-#define MFLC_PARAM_COUNT 100u
+#define MFLC_PARAM_COUNT 101u
 
 typedef struct {
     uint16_t id;

@@ -15,7 +15,7 @@ from typing import ClassVar, NamedTuple
 from mflc.errors import DecodeError, EncodeError
 
 PROTOCOL_VERSION = 2
-SCHEMA_HASH = 0x98D1BE3F
+SCHEMA_HASH = 0xC191B7E4
 MAX_PAYLOAD = 520
 TABLE_CHUNK_SIZE = 512
 TABLE_GRANULE = 32
@@ -1765,6 +1765,7 @@ PARAMS: dict[str, ParamInfo] = {
     "d2d_max_angle": ParamInfo(98, "d2d_max_angle", "q16", 0, 98304, 16384, False, 'D2 drone: |roll|, |pitch|, |yaw| target limit [rad]'),
     "d2d_yaw_hold": ParamInfo(99, "d2d_yaw_hold", "q16", -209715, 209715, 0, False, 'D2 drone: yaw target in PD mode and failsafe [rad]'),
     "d2d_thrust": ParamInfo(100, "d2d_thrust", "q16", 0, 65536, 32768, False, 'D2 drone: collective thrust of ACT_DRONE (0..1; 0.5 hover, the vehicle holds z = 1 m)'),
+    "d2d_pd_latch": ParamInfo(101, "d2d_pd_latch", "u32", 0, 1, 0, False, 'D2 drone: 1 = once inside d2d_capture the PD keeps the vehicle until the episode ends (no learned decisions after the capture); 0 = the learned control takes over again outside the circle'),
     "d3_g_min": ParamInfo(110, "d3_g_min", "q16", -6553600, 6553600, -655360, True, 'D3 goal agent state axis dG: first grid point [m] (Table 4.2)'),
     "d3_g_max": ParamInfo(111, "d3_g_max", "q16", -6553600, 6553600, 655360, True, 'D3 state axis dG: last grid point [m]'),
     "d3_g_step": ParamInfo(112, "d3_g_step", "q16", 66, 6553600, 131072, True, 'D3 state axis dG: grid step [m]'),
