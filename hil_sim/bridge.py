@@ -37,7 +37,7 @@ import math
 import os
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -55,6 +55,7 @@ from .sensors import SensorModel
 __all__ = [
     "CartBridge",
     "DroneBridge",
+    "DroneRig",
     "LockstepStats",
     "RealtimeStats",
     "RobotBridge",
@@ -752,3 +753,151 @@ class DroneBridge(_Bridge):
     def close(self) -> None:
         if self.conn is not None:
             self.conn.close()
+
+
+class DroneRig(DroneBridge):
+    """The ``drone`` rig (:class:`mflc.rig.Rig`): the firmware flies the built-in MAVLink vehicle in lockstep,
+    everything between them as encoded MAVLink 2 frames, as a real drone would be flown.
+
+    Per tick: the vehicle's telemetry (ATTITUDE, LOCAL_POSITION_NED, as decoded from their frames) ->
+    HIL_DRONE (sensor model in the path) -> firmware -> ACT_DRONE -> SET_ATTITUDE_TARGET (encoded) -> the
+    vehicle (``step()``: 10 ms) -> its telemetry frames. ``transport``:
+
+    * ``"inproc"``: the frames are passed in-process (packed by the sender, parsed by the receiver), no socket;
+    * ``"udp"``: the vehicle sends to ``udpout:127.0.0.1:PORT`` and the bridge listens there (pymavlink
+      ``udpin``): the frames cross the loopback interface. The same trajectory bit for bit: both decode the
+      same MAVLink 2 bytes (float32 fields).
+
+    Obstacles and the range are judged from the telemetry (what a ground station knows), not from the plant:
+    a collision when the body circle (``body_radius_m``) overlaps a cylinder, out of range beyond
+    ``bounds_m`` in x or y. ``obs`` is (x, y, z, vx, vy, vz, roll, pitch, yaw) NED as decoded.
+    """
+
+    kind = "drone"
+
+    def __init__(self, vehicle: Any, fw: FirmwareClient, *, obstacles: Sequence[Sequence[float]] = (),
+                 bounds_m: float = 10.0, body_radius_m: float = 0.265, transport: str = "inproc",
+                 udp_port: int = 0, sensors: SensorModel | None = None, heartbeat_every: int = 20,
+                 timeout_s: float = 5.0) -> None:
+        if transport not in ("inproc", "udp"):
+            raise ConfigError(f"rig.mavlink.transport: must be 'inproc' or 'udp', not {transport!r}")
+        super().__init__(vehicle, fw, sensors, heartbeat_every)
+        self.transport = transport
+        self.dt_s = TICK_S
+        self.obstacles = [tuple(float(v) for v in ob) for ob in obstacles]
+        self.bounds_m = float(bounds_m)
+        self.body_radius_m = float(body_radius_m)
+        self.timeout_s = float(timeout_s)
+        self._udp: Any = None
+        self._tele: dict[str, tuple[float, ...]] = {}
+        self.frames_in = 0
+        if transport == "udp":
+            from pymavlink import mavutil
+
+            self._udp = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", source_system=255,
+                                                   source_component=190)
+            for mid in (self._mav2.MAVLINK_MSG_ID_ATTITUDE, self._mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
+                vehicle.set_message_interval(mid, TICK_S)
+            vehicle.send_telemetry_now()  # the first datagram tells the listening side where the vehicle is
+            self._read_udp(int(vehicle.time_s * 1000) & 0xFFFFFFFF)
+            self.frames_in = 0  # count the frames of the ticks and resets only
+        self.obs: tuple[float, ...] = (0.0,) * 9
+
+    # ------------------------------------------------------------------ MAVLink both ways
+    def _send(self, msg: Any) -> None:
+        if self._udp is not None:
+            self._udp.mav.send(msg)
+        else:
+            self.vehicle.handle_message(self._through_wire(msg))
+
+    def _take(self, m: Any) -> None:
+        t = m.get_type()
+        if t == "ATTITUDE":
+            self._tele["ATTITUDE"] = (m.time_boot_ms, m.roll, m.pitch, m.yaw)
+        elif t == "LOCAL_POSITION_NED":
+            self._tele["LOCAL_POSITION_NED"] = (m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz)
+
+    def _read_udp(self, t_ms: int) -> None:
+        """Reads the vehicle's datagrams until ATTITUDE and LOCAL_POSITION_NED of time ``t_ms`` are in."""
+        give_up = time.monotonic() + self.timeout_s
+        while True:
+            a, p = self._tele.get("ATTITUDE"), self._tele.get("LOCAL_POSITION_NED")
+            if a is not None and p is not None and a[0] == t_ms and p[0] == t_ms:
+                return
+            left = give_up - time.monotonic()
+            if left <= 0:
+                raise LinkTimeoutError(f"no ATTITUDE + LOCAL_POSITION_NED of t = {t_ms} ms from the vehicle over UDP "
+                                       f"within {self.timeout_s} s")
+            m = self._udp.recv_match(type=["ATTITUDE", "LOCAL_POSITION_NED"], blocking=True, timeout=min(left, 0.5))
+            if m is not None:
+                self.frames_in += 1
+                self._take(m)
+
+    def _telemetry(self) -> None:
+        """The vehicle's telemetry after its step (or reset), through the chosen transport."""
+        self._tele.clear()  # a reset keeps the clock: the previous tick's frames carry the same time stamp
+        if self._udp is not None:
+            self._read_udp(int(self.vehicle.time_s * 1000) & 0xFFFFFFFF)
+            return
+        for m in self._dec.parse_buffer(bytearray(self.vehicle.telemetry_frames())) or ():
+            self.frames_in += 1
+            self._take(m)
+
+    def _observe(self) -> tuple[float, ...]:
+        _, roll, pitch, yaw = self._tele["ATTITUDE"]
+        _, x, y, z, vx, vy, vz = self._tele["LOCAL_POSITION_NED"]
+        self.obs = (x, y, z, vx, vy, vz, roll, pitch, yaw)
+        return self.obs
+
+    def _state_ned(self) -> tuple[Sequence[float], Sequence[float], Sequence[float]]:
+        o = self.obs
+        return o[0:3], o[3:6], o[6:9]
+
+    def _event(self) -> str | None:
+        x, y = self.obs[0], self.obs[1]
+        for ob in self.obstacles:
+            if math.hypot(x - ob[0], y - ob[1]) < ob[2] + self.body_radius_m:
+                return "collision"
+        if abs(x) > self.bounds_m or abs(y) > self.bounds_m:
+            return "range"
+        return None
+
+    # ------------------------------------------------------------------ the rig interface
+    def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None) -> tuple[float, ...]:
+        """Puts the vehicle back (``options``: ``Quadrotor.reset`` options, e.g. ``position``, ``altitude_m``):
+        armed in the air in HOLD, then a level set point and the switch to OFFBOARD (as a companion computer
+        takes over a PX4); the sensor model's noise is reseeded from ``seed``."""
+        self.vehicle.reset(seed=seed, options=dict(options or {}))
+        self.set_mode_offboard()
+        self.terminated = False
+        if self.sensors is not None:
+            self.sensors.reset(seed=None if seed is None else sensor_seed(seed))
+        if self._udp is not None:
+            self.vehicle.send_telemetry_now()
+        self._telemetry()
+        return self._observe()
+
+    def tick(self, *, apply: bool = True) -> Tick:
+        """HIL_DRONE of the telemetry -> firmware -> ACT_DRONE -> SET_ATTITUDE_TARGET -> vehicle step -> telemetry
+        (``apply=False``: the firmware ticks on the current telemetry, the vehicle does not move)."""
+        msg = self.hil_frame()
+        self._heartbeat_if_due()
+        act, exps = self.fw.step_hil(msg, M.ActDroneMsg)
+        self.tick_no += 1
+        self.ticks_run += 1
+        if not apply:
+            return Tick(act, exps, self.obs, None, self.terminated)
+        self._send(self.attitude_target(act))  # type: ignore[arg-type]
+        self.setpoints_sent += 1
+        self.vehicle.step(wait_for_message_s=self.timeout_s if self._udp is not None else 0.0)
+        self._telemetry()
+        self._observe()
+        ev = self._event()
+        self.terminated = ev is not None
+        return Tick(act, exps, self.obs, ev, self.terminated)
+
+    def close(self) -> None:
+        if self._udp is not None:
+            self._udp.close()
+            self._udp = None
+        self.vehicle.close()

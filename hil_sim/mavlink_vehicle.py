@@ -294,6 +294,7 @@ class MavlinkVehicle:
         self.statustexts: deque[tuple[int, str]] = deque(maxlen=200)  # (severity, text), newest last
         self.overruns = 0  # real-time ticks that could not keep up
         self.last_info: dict[str, Any] = {}
+        self._telemetry_enc: Any = None  # encoder of telemetry_frames()
 
     # ------------------------------------------------------------------------------------ public API
     @property
@@ -348,6 +349,28 @@ class MavlinkVehicle:
             self._send_streams()
             self._send_queued_params()
         return self.pose()
+
+    def telemetry_frames(self) -> bytes:
+        """The telemetry a lockstep HIL bridge reads, now, as encoded MAVLink 2 frames (ATTITUDE then
+        LOCAL_POSITION_NED, the values and time stamp the streams would carry): the in-process path of the
+        bridge, which decodes them exactly as it decodes the same frames received over UDP."""
+        with self._lock:
+            p = self.plant
+            if self._telemetry_enc is None:
+                self._telemetry_enc = mavlink2.MAVLink(None, srcSystem=self.system_id, srcComponent=self.component_id)
+            enc = self._telemetry_enc
+            t_ms = int(self._clock * 1000) & 0xFFFFFFFF
+            pr, qr, rr = (float(v) for v in p.body_rates)
+            att = M.MAVLink_attitude_message(t_ms, p.roll, p.pitch, p.yaw, pr, qr, rr)
+            lpn = M.MAVLink_local_position_ned_message(t_ms, p.x, p.y, p.z, p.vx, p.vy, p.vz)
+            return bytes(att.pack(enc)) + bytes(lpn.pack(enc))
+
+    def send_telemetry_now(self) -> None:
+        """Sends ATTITUDE and LOCAL_POSITION_NED on every link at once (a lockstep bridge over UDP after a
+        reset, before the first step)."""
+        with self._lock:
+            self._send_now(M.MAVLINK_MSG_ID_ATTITUDE)
+            self._send_now(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
 
     def handle_message(self, msg: Any) -> None:
         """Process a decoded pymavlink message as if it had arrived on the first link (lockstep injection)."""

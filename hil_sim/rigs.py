@@ -10,6 +10,17 @@ Cart spec (``kind = "cart"``)::
     sensors     = {...}    # noise_std, quant_step (4 values: x, xdot, theta, omega), latency_ticks;
                            # absent or all zero: the firmware sees the exact plant state
 
+Drone spec (``kind = "drone"``, the D2 drone of seed 3.3)::
+
+    vehicle     = {...}    # QuadrotorParams fields (hil_sim.plants.quadrotor), e.g. tilt_max_rad
+    arena       = {bounds_m = 10.0, obstacles = [[x, y, diameter], ...]}   # NED, m
+    mavlink     = {transport = "inproc" | "udp", udp_port = 0, out = "udpout:127.0.0.1:14550"}
+    sensors     = {...}    # as the cart's, 9 values (x, y, z, vx, vy, vz, roll, pitch, yaw)
+
+``transport`` says how the MAVLink 2 frames between the bridge and the built-in vehicle travel (in-process or
+over loopback UDP, the same trajectory bit for bit); ``out`` is where the vehicle also sends its heartbeat (a
+ground station may listen there).
+
 Every random source (sensor noise) is seeded from the rig's ``seed``.
 """
 
@@ -20,12 +31,12 @@ from typing import Any
 
 from mflc.link.client import FirmwareClient
 
-from .bridge import CartBridge
+from .bridge import CartBridge, DroneRig
 from .plants.cart_pendulum import CartPendulum, CartPendulumParams
 from .plants.constraints import Constraints, PlantConfigError
 from .sensors import SensorModel
 
-__all__ = ["CART", "CartRigs", "sensor_model"]
+__all__ = ["CART", "DRONE", "CartRigs", "DroneRigs", "sensor_model"]
 
 _SENSOR_KEYS = {"noise_std", "quant_step", "latency_ticks"}
 
@@ -69,3 +80,53 @@ class CartRigs:
 
 
 CART = CartRigs()
+
+
+class DroneRigs:
+    """Drone rigs (HIL_DRONE / ACT_DRONE) for D2 drone: the built-in MAVLink vehicle in lockstep."""
+
+    kind = "drone"
+
+    def plant(self, spec: Mapping[str, Any], *, seed: int) -> Any:
+        from .plants.quadrotor import Quadrotor, QuadrotorParams
+
+        _check_keys(spec, {"vehicle", "arena", "mavlink", "sensors"}, "rig")
+        base = QuadrotorParams()
+        over = dict(spec.get("vehicle", {}))
+        unknown = sorted(set(over) - set(base.__dataclass_fields__))
+        if unknown:
+            raise PlantConfigError(f"rig.vehicle: unknown key(s) {', '.join(unknown)}")
+        arena = dict(spec.get("arena", {}))
+        _check_keys(arena, {"bounds_m", "obstacles"}, "rig.arena")
+        obstacles = [(float(o[0]), float(o[1]), float(o[2]) / 2.0) for o in arena.get("obstacles", ())]
+        return Quadrotor(base.with_(**over), seed=seed, obstacles=obstacles,
+                         bounds_m=float(arena.get("bounds_m", 10.0)))
+
+    def open(self, fw: FirmwareClient, spec: Mapping[str, Any], *, seed: int) -> DroneRig:
+        from .mavlink_vehicle import MavlinkVehicle
+
+        plant = self.plant(spec, seed=seed)
+        mav = dict(spec.get("mavlink", {}))
+        _check_keys(mav, {"transport", "udp_port", "out"}, "rig.mavlink")
+        transport = str(mav.get("transport", "inproc"))
+        port = int(mav.get("udp_port", 0))
+        if transport == "udp" and port == 0:
+            import socket
+
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # a free loopback port
+                s.bind(("127.0.0.1", 0))
+                port = s.getsockname()[1]
+        links = [str(mav.get("out", "udpout:127.0.0.1:14550"))]
+        if transport == "udp":
+            links.insert(0, f"udpout:127.0.0.1:{port}")
+        # the plant flies on past obstacles and bounds: the rig judges them from the telemetry
+        obstacles = [tuple(float(v) for v in o) for o in plant.obstacles]
+        plant.obstacles = plant.obstacles[:0]
+        bounds = plant.bounds_m
+        plant.bounds_m = float("inf")
+        vehicle = MavlinkVehicle(plant, links, streams=False)
+        return DroneRig(vehicle, fw, obstacles=obstacles, bounds_m=bounds, body_radius_m=plant.params.body_radius_m,
+                        transport=transport, udp_port=port, sensors=sensor_model(spec.get("sensors"), 9, seed))
+
+
+DRONE = DroneRigs()

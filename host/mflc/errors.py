@@ -46,3 +46,8 @@ class TableError(MflcError):
 
 class ConfigError(MflcError):
     """An experiment or configuration file is invalid."""
+
+
+class TableFullError(TableError):
+    """A sparse table would need more records than the firmware's slot holds: the learning stops with this error
+    (never a silent loss of an update)."""

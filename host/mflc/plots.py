@@ -189,3 +189,78 @@ def lean_traces(traces: dict[float, Sequence[Sequence[float]]], run_dir: Path, t
         fig.savefig(run_dir / fname)
         out.append(run_dir / fname)
     return out
+
+
+def drone_paths(traces: dict[int, Sequence[Sequence[float]]], targets: Sequence[Sequence[float]],
+                obstacles: Sequence[Sequence[float]], start: Sequence[float], bounds_m: float, capture_m: float,
+                path: Path, title: str) -> Path:
+    """The greedy paths to every target around the obstacles on one map (fig. 3.18). Axes: east (y) to the
+    right, north (x) up, as a map of the NED frame; traces are (t, x, y, z, roll, pitch, yaw)."""
+    from matplotlib.patches import Circle
+
+    fig, ax = _subplots(figsize=(6.0, 6.0), dpi=110)
+    for ox, oy, d in obstacles:
+        ax.add_patch(Circle((oy, ox), d / 2.0, color="0.35"))
+    for i, (tx, ty) in enumerate(targets):
+        ax.add_patch(Circle((ty, tx), capture_m, fill=False, ls=":", color=f"C{i}"))
+        ax.plot([ty], [tx], marker="*", ms=12, color=f"C{i}")
+        ax.annotate(f"T{i + 1}", (ty, tx), textcoords="offset points", xytext=(6, 6), fontsize=9)
+        tr = traces.get(i)
+        if tr:
+            ax.plot([p[2] for p in tr], [p[1] for p in tr], color=f"C{i}", lw=1.4)
+    ax.plot([start[1]], [start[0]], marker="o", color="k")
+    ax.set_xlim(-bounds_m, bounds_m)
+    ax.set_ylim(-bounds_m, bounds_m)
+    ax.set_aspect("equal")
+    ax.set_xlabel("y (east) [m]")
+    ax.set_ylabel("x (north) [m]")
+    ax.grid(alpha=0.3)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def drone_trace(trace: Sequence[Sequence[float]], target: Sequence[float], path: Path, title: str) -> Path:
+    """Position per axis and roll, pitch, yaw over time of one greedy episode (fig. 3.19 a, b)."""
+    fig, (a1, a2) = _subplots(2, 1, figsize=(6.4, 5.4), dpi=110, sharex=True)
+    t = [p[0] for p in trace]
+    for j, (name, goal) in enumerate((("x", target[0]), ("y", target[1]), ("z", None))):
+        vals = [p[1 + j] for p in trace]
+        a1.plot(t, vals, label=name, color=f"C{j}")
+        if goal is not None:
+            a1.axhline(goal, ls=":", color=f"C{j}")
+    a1.set_ylabel("position (NED) [m]")
+    a1.legend(fontsize=8)
+    a1.grid(alpha=0.3)
+    for j, name in enumerate(("roll", "pitch", "yaw")):
+        a2.plot(t, [p[4 + j] for p in trace], label=name, color=f"C{j}")
+    a2.set_ylabel("angle [rad]")
+    a2.set_xlabel("time [s]")
+    a2.legend(fontsize=8)
+    a2.grid(alpha=0.3)
+    a1.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def drone_windows(targets: Sequence[dict[str, Any]], path: Path, title: str) -> Path:
+    """Successes and collisions per window of learning episodes, one line per target."""
+    fig, (a1, a2) = _subplots(2, 1, figsize=(6.4, 5.0), dpi=110, sharex=True)
+    for i, t in enumerate(targets):
+        lw = t["learning"]
+        w = lw["window"]
+        xs = [(j + 1) * w for j in range(len(lw["successes"]))]
+        a1.plot(xs, lw["successes"], marker=".", color=f"C{i}", label=f"T{i + 1}")
+        a2.plot(xs, [c + r for c, r in zip(lw["collisions"], lw["out_of_range"])], marker=".", color=f"C{i}")
+    a1.set_ylabel("targets reached")
+    a2.set_ylabel("collisions + out of range")
+    a2.set_xlabel("learning episodes")
+    a1.legend(fontsize=7, ncol=3)
+    for a in (a1, a2):
+        a.grid(alpha=0.3)
+    a1.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path

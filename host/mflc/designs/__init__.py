@@ -4,6 +4,7 @@
 |---|---|---|---|
 | ``D1`` | :class:`~mflc.designs.d1.D1` | ch. 2, substitute targets (swing-up) | cart |
 | ``D2_LEAN`` | :class:`~mflc.designs.d2_lean.D2Lean` | ch. 3.2, rapid position control by the lean angle | cart |
+| ``D2_DRONE`` | :class:`~mflc.designs.d2_drone.D2Drone` | ch. 3.3, the drone among obstacles (three knowledges) | drone |
 """
 
 from __future__ import annotations
@@ -46,8 +47,14 @@ def _d2_lean(doc: dict[str, Any], where: str, seed: int | None) -> Design:
     return D2Lean(parse_d2_lean(doc, where), seed)
 
 
+def _d2_drone(doc: dict[str, Any], where: str, seed: int | None) -> Design:
+    from mflc.designs.d2_drone import D2Drone, parse_d2_drone
+
+    return D2Drone(parse_d2_drone(doc, where), seed)
+
+
 #: experiment.design -> builder of the adapter from a parsed experiment document
-DESIGNS = {"D1": _d1, "D2_LEAN": _d2_lean}
+DESIGNS = {"D1": _d1, "D2_LEAN": _d2_lean, "D2_DRONE": _d2_drone}
 
 
 def parse(doc: dict[str, Any], where: str = "<experiment>", *, seed: int | None = None) -> Design:

@@ -185,6 +185,17 @@ def _convert(where: str, key: str, kind: str, v: Any) -> Any:
                                   f"with min < max, got {b!r}")
             out.append(tuple(float(e) for e in b))
         return tuple(out)
+    if kind in ("points2", "points3"):
+        n = int(kind[-1])
+        shape = "[x, y]" if n == 2 else "[x, y, diameter]"
+        if not isinstance(v, list) or not v:
+            raise bad(f"must be a non-empty list of {shape}")
+        pts = []
+        for i, pt in enumerate(v):
+            if not (isinstance(pt, list) and len(pt) == n and all(_isnum(e) for e in pt)):
+                raise ConfigError(f"{where}: {key}[{i}]: must be {shape}, got {pt!r}")
+            pts.append(tuple(float(e) for e in pt))
+        return tuple(pts)
     if kind == "state":
         if not (isinstance(v, list) and len(v) == 4 and all(_isnum(e) for e in v)):
             raise bad("must be [x, xdot, theta, omega]")

@@ -709,6 +709,29 @@ class FirmwareClient:
             out += ch.data  # type: ignore[attr-defined]
         return np.frombuffer(bytes(out), dtype="<i2").reshape(n_states, n_actions).copy()
 
+    def pull_sparse_table(self, table_id: int, n_records: int, n_states: int, n_actions: int,
+                          default_value: int = 0) -> np.ndarray:
+        """Reads the active sparse table's ``n_records`` records back with TABLE_READ, as the dense int16 table
+        [state][action] it stands for (absent states: ``default_value``)."""
+        stride = (4 + 2 * n_actions + 3) & ~3
+        size = n_records * stride
+        out = bytearray()
+        while len(out) < size:
+            off = len(out)
+            n = min(self.chunk_size(), size - off)
+            ch = self.request(M.TableReadMsg(table_id=table_id, offset=off, length=n), M.TableChunkMsg, "TABLE_READ")
+            if ch.offset != off or len(ch.data) != n:  # type: ignore[attr-defined]
+                raise TableError(f"TABLE_READ answered offset {ch.offset} length {len(ch.data)}, asked {off}/{n}")  # type: ignore[attr-defined]
+            out += ch.data  # type: ignore[attr-defined]
+        dense = np.full((n_states, n_actions), default_value, dtype=np.int16)
+        for i in range(n_records):
+            rec = bytes(out[i * stride:(i + 1) * stride])
+            (s,) = struct.unpack_from("<I", rec)
+            if s >= n_states:
+                raise TableError(f"sparse record {i}: state {s} beyond the table's {n_states}")
+            dense[s] = np.frombuffer(rec[4:4 + 2 * n_actions], dtype="<i2")
+        return dense
+
     # -------------------------------------------------------------------------------- lockstep
 
     _CART_ID = bytes((M.HilCartMsg.ID,))

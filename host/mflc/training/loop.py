@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from mflc.designs.base import POLICIES, Design, Progress, TrialPlan, trial_seed
-from mflc.errors import ConfigError, MflcError
+from mflc.errors import ConfigError, MflcError, TableFullError
 from mflc.learning.rules import quantise
 from mflc.link.client import FirmwareClient, FirmwareRefused
 from mflc.protocol import messages as M
@@ -83,6 +83,9 @@ class Trainer:
         self.max_trials = max_trials
         self.prog = Progress(design.name, design.seed)
         self._frac_bits = {t.table_id: t.frac_bits for t in design.tables}
+        #: sparse tables: the states that hold a record in the firmware (pushed rows + rows Q updates inserted)
+        self._records: dict[int, set[int]] = {t.table_id: set() for t in design.tables if t.sparse}
+        self._peak: dict[int, int] = {t: 0 for t in self._records}
         self._stop = False
 
     # ------------------------------------------------------------------ set-up
@@ -109,7 +112,8 @@ class Trainer:
         version = self.prog.table_version
         for spec in self.design.tables:
             if spec.sparse:
-                raise MflcError("sparse tables are not pushed by the loop yet")  # pragma: no cover - drone issue
+                version = self._push_sparse(spec, version, only_if_different)
+                continue
             image = self.design.table_image(spec.table_id)
             st = self.fw.table_status(spec.table_id)
             if only_if_different and st.active_version > 0 and st.active_crc32 == self.fw.image_crc(image):
@@ -122,12 +126,84 @@ class Trainer:
                 raise MflcError(f"table {spec.table_id} transfer not accepted: {st}")
         self.prog.table_version = version + 1
 
+    # ------------------------------------------------------------------ sparse tables (firmware/core/qtable.h)
+    def sparse_capacity(self) -> int | None:
+        """Records a sparse table slot of the connected firmware holds (HELLO_ACK table_capacity / record
+        stride), None when the firmware did not say."""
+        info = self.fw.info
+        specs = [t for t in self.design.tables if t.sparse]
+        if info is None or not specs:
+            return None
+        stride = (4 + 2 * specs[0].n_actions + 3) & ~3
+        return int(info.table_capacity) // stride
+
+    @staticmethod
+    def _sparse_crc(image: np.ndarray, states: set[int], n_actions: int) -> int:
+        """CRC-32 of the sparse image of ``states``' rows (the firmware's content CRC of that table)."""
+        import struct
+        import zlib
+
+        stride = (4 + 2 * n_actions + 3) & ~3
+        crc = 0
+        for s in sorted(states):
+            rec = struct.pack("<I", s) + np.ascontiguousarray(image[s], dtype="<i2").tobytes()
+            crc = zlib.crc32(rec + bytes(stride - len(rec)), crc)
+        return crc & 0xFFFFFFFF
+
+    def _push_sparse(self, spec: Any, version: int, only_if_different: bool) -> int:
+        tid = spec.table_id
+        image = self.design.table_image(tid)
+        rows = {int(s): image[s] for s in np.flatnonzero(np.any(image != 0, axis=1))}
+        cap = self.sparse_capacity()
+        if cap is not None and len(rows) > cap:
+            raise TableFullError(f"{self.design.name}: table {tid} has {len(rows)} rows that differ from the default, "
+                                 f"the firmware's sparse slot holds {cap} records (firmware/app/app.h APP_SLOT_BYTES)")
+        st = self.fw.table_status(tid)
+        if only_if_different and st.active_version > 0 and st.active_crc32 == self._sparse_crc(image, set(rows),
+                                                                                                spec.n_actions):
+            self._records[tid] = set(rows)
+            return max(version, st.active_version)
+        version = max(version, st.active_version + 1)
+        st = self.fw.push_sparse_table(tid, rows, n_states=spec.n_states, n_actions=spec.n_actions, version=version,
+                                       disc_hash=spec.disc_hash, frac_bits=spec.frac_bits)
+        if st.state != M.TableState.READY:
+            raise MflcError(f"table {tid} transfer not accepted: {st}")
+        self._records[tid] = set(rows)
+        self._peak[tid] = max(self._peak[tid], len(rows))
+        return version
+
+    def _insert_record(self, tid: int, s: int) -> None:
+        """A Q update to a state without a record inserts one in the firmware: refused here, with the reason,
+        when the slot is full (the firmware would refuse it too: an update must never be lost silently)."""
+        recs = self._records[tid]
+        if s in recs:
+            return
+        cap = self.sparse_capacity()
+        if cap is not None and len(recs) >= cap:
+            raise TableFullError(f"{self.design.name}: sparse table {tid} is full ({len(recs)} records of {cap}) at "
+                                 f"trial {self.prog.trial}: state {s} needs a new record; the knowledge visits more "
+                                 "states than the firmware's slot holds (raise APP_SLOT_BYTES or coarsen the grid)")
+        recs.add(s)
+        self._peak[tid] = max(self._peak[tid], len(recs))
+
+    def table_fill(self) -> dict[str, dict[str, int | None]]:
+        """Per sparse table: records in the firmware now, the most it held during the run, the capacity."""
+        cap = self.sparse_capacity()
+        return {str(t): {"records": len(r), "peak_records": self._peak[t], "capacity": cap}
+                for t, r in self._records.items()}
+
     def verify_tables(self) -> None:
         """Raises MflcError unless every table of the firmware holds exactly the host's knowledge (quantised):
         its content CRC (pending Q updates applied) against the host's CRC of the same image."""
         for spec in self.design.tables:
             image = self.design.table_image(spec.table_id)
             fw_crc = self.fw.table_crc(spec.table_id)
+            if spec.sparse:
+                want = self._sparse_crc(image, self._records[spec.table_id], spec.n_actions)
+                if fw_crc != want:
+                    raise MflcError(f"sparse table {spec.table_id}: the firmware's content (CRC-32 0x{fw_crc:08X}) is "
+                                    f"not the host's knowledge (0x{want:08X}) at trial {self.prog.trial}")
+                continue
             if fw_crc != self.fw.image_crc(image):
                 raise MflcError(f"table {spec.table_id}: the firmware's content (CRC-32 0x{fw_crc:08X}) is not the "
                                 f"host's knowledge (0x{self.fw.image_crc(image):08X}) at trial {self.prog.trial}")
@@ -183,6 +259,8 @@ class Trainer:
         self.fw.set_mode(M.Mode.IDLE)
         self.push_knowledge()
         self.rig.tick(apply=False)
+        if self._records:
+            self.prog.extra["sparse_fill"] = self.table_fill()
 
     def run_realtime(self, seconds: float) -> Progress:
         """Runs the schedule in real time instead of lockstep: per trial the firmware free-runs on its own 100 Hz
@@ -246,6 +324,8 @@ class Trainer:
         ended = None
         for e in exps:
             for table_id, s, a in d.learn(e, learn):
+                if table_id in self._records:
+                    self._insert_record(table_id, s)
                 value = int(quantise(d.table(table_id)[s, a], self._frac_bits[table_id]))
                 self.fw.q_update(table_id, s, a, value)
                 self.prog.updates += 1

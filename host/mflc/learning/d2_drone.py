@@ -1,0 +1,139 @@
+"""D2 drone (seed 3.3): the rules of rapid position control among obstacles by three knowledges, in float.
+
+The firmware (firmware/app/design_d2_drone.c) recognises s = (x, y, vx, vy) on the grid of Table 3.5 and picks
+the target angles theta_roll, theta_pitch, theta_yaw from Q_roll, Q_pitch, Q_yaw every second; the host learns.
+This module holds what both the training adapter (:mod:`mflc.designs.d2_drone`) and a host-side dense reference
+use:
+
+* the reward of eq. 3.5, ``rew = (d_s - d_s' + 1) / d_s'`` (d: horizontal distance to the target), with the
+  constant of 3.3.3 (-2) when the step ends out of range or on an obstacle (and, as the seed's "failed to reach
+  the target within the designated simulation time", when the episode's time runs out);
+* the update of eq. 3.3-3.4 applied to each knowledge with its own action and its own Q_max over s';
+* the geometry checks of the experiment (start, targets, obstacles, range).
+
+The knowledges are independent learners sharing one reward, as the seed's fig. 3.16 draws them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mflc.errors import ConfigError
+from mflc.learning.recognition import Axis
+
+__all__ = ["D2DroneConfig", "check_geometry", "q_update", "reward", "state_index"]
+
+
+@dataclass(frozen=True)
+class D2DroneConfig:
+    """A validated D2 drone experiment (experiments/d2_drone_obstacles.toml)."""
+
+    name: str
+    seed: int
+    x_axis: tuple[float, float, float]
+    y_axis: tuple[float, float, float]
+    v_axis: tuple[float, float, float]
+    angle_axis: tuple[float, float, float]
+    alpha: float
+    gamma: float
+    reward_fail: float
+    reward_timeout: float
+    min_distance_m: float
+    policy: str
+    epsilon: float
+    eval_policy: str
+    episodes_per_target: int
+    eval_episodes: int
+    episode_time_s: float
+    renew_s: float
+    end_at_capture: bool
+    start: tuple[float, float]
+    altitude_m: float
+    bounds_m: float
+    obstacles: tuple[tuple[float, float, float], ...]
+    targets: tuple[tuple[float, float], ...]
+    capture_m: float
+    hold_tolerance_m: float
+    pd_kp: float
+    pd_kd: float
+    max_angle_rad: float
+    yaw_hold_rad: float
+    pd_latch: bool
+    thrust: float
+    transport: str
+    plant_overrides: dict[str, Any] = field(default_factory=dict)
+    sensors: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def axes(self) -> tuple[Axis, Axis, Axis, Axis]:
+        """The state axes in the firmware's order: x, y, vx, vy."""
+        v = Axis(*self.v_axis)
+        return Axis(*self.x_axis), Axis(*self.y_axis), v, v
+
+    @property
+    def angle(self) -> Axis:
+        return Axis(*self.angle_axis)
+
+    @property
+    def n_states(self) -> int:
+        n = 1
+        for a in self.axes:
+            n *= a.n
+        return n
+
+
+def state_index(cfg: D2DroneConfig, x: float, y: float, vx: float, vy: float) -> int:
+    """Row-major state index of (x, y, vx, vy) (nearest grid points, ends clamped), as disc_state_index."""
+    s = 0
+    for ax, v in zip(cfg.axes, (x, y, vx, vy)):
+        s = s * ax.n + ax.index(v)
+    return s
+
+
+def reward(cfg: D2DroneConfig, d_prev_m: float, d_now_m: float) -> float:
+    """Eq. 3.5: (d_s - d_s' + 1) / d_s', d_s' bounded below by ``min_distance_m`` (the target's own point)."""
+    return (d_prev_m - d_now_m + 1.0) / max(d_now_m, cfg.min_distance_m)
+
+
+def q_update(cfg: D2DroneConfig, q: np.ndarray, s: int, a: int, rew: float, s_next: int | None) -> None:
+    """Eq. 3.3-3.4 on one knowledge: Q(s, a) = (1 - alpha) Q(s, a) + alpha (rew + gamma max_a' Q(s', a')),
+    without the bootstrap term when the step ended the trajectory (``s_next`` None)."""
+    target = rew if s_next is None else rew + cfg.gamma * float(np.max(q[s_next]))
+    q[s, a] = (1.0 - cfg.alpha) * q[s, a] + cfg.alpha * target
+
+
+def clearance_m(obstacles: Sequence[tuple[float, float, float]], x: float, y: float, body_radius_m: float) -> float:
+    """Smallest gap between the body circle and an obstacle cylinder [m] (negative: overlapping)."""
+    if not obstacles:
+        return math.inf
+    return min(math.hypot(x - ox, y - oy) - d / 2.0 - body_radius_m for ox, oy, d in obstacles)
+
+
+def check_geometry(cfg: D2DroneConfig, where: str, body_radius_m: float) -> None:
+    """Bad geometry refused before training starts: obstacles over the start or a target, a target or the start
+    outside the state range or the arena."""
+    ax, ay = cfg.axes[0], cfg.axes[1]
+    lim_x = (max(ax.lo, -cfg.bounds_m), min(ax.hi, cfg.bounds_m))
+    lim_y = (max(ay.lo, -cfg.bounds_m), min(ay.hi, cfg.bounds_m))
+    points = [("arena.start", cfg.start)] + [(f"arena.targets[{i}]", t) for i, t in enumerate(cfg.targets)]
+    for what, (x, y) in points:
+        if not (lim_x[0] <= x <= lim_x[1] and lim_y[0] <= y <= lim_y[1]):
+            raise ConfigError(f"{where}: {what}: ({x:g}, {y:g}) m is outside the state range x {list(lim_x)}, "
+                              f"y {list(lim_y)} m (recognition axes and arena.bounds_m)")
+        for j, (ox, oy, d) in enumerate(cfg.obstacles):
+            gap = math.hypot(x - ox, y - oy) - d / 2.0 - body_radius_m
+            if gap <= 0.0:
+                raise ConfigError(f"{where}: arena.obstacles[{j}]: the cylinder at ({ox:g}, {oy:g}) m, {d:g} m across, "
+                                  f"overlaps {what} ({x:g}, {y:g}) m with the vehicle's body radius "
+                                  f"{body_radius_m:g} m")
+    for j, (_, _, d) in enumerate(cfg.obstacles):
+        if d <= 0:
+            raise ConfigError(f"{where}: arena.obstacles[{j}]: diameter must be > 0, got {d:g}")
+    if math.hypot(cfg.start[0] - cfg.targets[0][0], cfg.start[1] - cfg.targets[0][1]) < 0 or any(
+            math.hypot(cfg.start[0] - tx, cfg.start[1] - ty) <= cfg.capture_m for tx, ty in cfg.targets):
+        raise ConfigError(f"{where}: arena.targets: a target lies within control.capture_m of the start")

@@ -1,0 +1,229 @@
+"""Chapter 3.3 through the firmware: the drone among obstacles (D2 drone), learning through MAVLink.
+
+* The experiment file is data and bad geometry is refused by name before anything runs (an obstacle over the start
+  or a target, a target outside the state range); a vehicle URL that does not answer is a clear error.
+* The MAVLink path: firmware -> ACT_DRONE -> SET_ATTITUDE_TARGET -> the built-in vehicle -> ATTITUDE +
+  LOCAL_POSITION_NED -> HIL_DRONE, as encoded MAVLink 2 frames, in-process and over loopback UDP: the same
+  trajectory and the same knowledge bit for bit.
+* Sparse tables: the fill is reported; the firmware's tables equal the host's knowledge (content CRC, read back);
+  a table that would overflow its slot stops the run with TableFullError, never a silent loss.
+* Selection parity: the firmware's three draws (roll, pitch, yaw, in that order, epsilon-greedy) are the float
+  reference's (mflc.learning.policy: PCG32) for several seeds.
+* Learning: a short schedule through the native firmware reaches the goal and the PD holds it (test_learns_*).
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, build_dir, need
+from mflc import designs
+from mflc.errors import ConfigError, LinkTimeoutError, TableFullError
+from mflc.learning import d2_drone as L
+from mflc.learning.policy import epsilon_greedy, mode_rng
+from mflc.learning.rules import quantise
+from mflc.link.client import open_firmware
+from mflc.protocol import messages as M
+
+EXP = ROOT / "experiments" / "d2_drone_obstacles.toml"
+
+
+def _fw():
+    need(build_dir("native") / "mflc_fw", "native firmware")
+    return open_firmware(f"native:{build_dir('native') / 'mflc_fw'}")
+
+
+def _trainer(fw, *sets: str, max_trials: int | None = None):
+    from mflc.training import Trainer
+
+    d = designs.load(EXP, overrides=list(sets))
+    tr = Trainer(d, fw, max_trials=max_trials)
+    tr.configure_firmware()
+    return d, tr
+
+
+# ------------------------------------------------------------------------------------------------ the file
+def test_experiment_file_is_the_seeds() -> None:
+    d = designs.load(EXP)
+    c = d.cfg
+    assert d.key == "D2_DRONE" and d.rig_kind == "drone"
+    assert (c.x_axis, c.y_axis, c.v_axis, c.angle_axis) == ((-10, 10, 2), (-10, 10, 2), (-10, 10, 2), (-0.25, 0.25, 0.05))
+    assert c.n_states == 11 ** 4 and c.angle.n == 11 and (c.alpha, c.gamma) == (0.5, 0.3)
+    assert len(c.targets) == 6 and len(c.obstacles) == 4 and all(o[2] == 1.0 for o in c.obstacles)
+    assert c.episode_time_s == 30 and c.renew_s == 1 and c.reward_fail == -2 and c.capture_m == 1
+    assert c.episodes_per_target * len(c.targets) == 3000
+    assert [t.sparse for t in d.tables] == [True, True, True]
+
+
+@pytest.mark.parametrize("override, what", [
+    ("arena.obstacles=[[0.3, 0.0, 1.0]]", "overlaps arena.start"),
+    ("arena.obstacles=[[8.0, 0.5, 1.0]]", "overlaps arena.targets[0]"),
+    ("arena.targets=[[12.0, 0.0]]", "arena.targets[0]: (12, 0) m is outside the state range"),
+    ("arena.start=[0.0, -11.0]", "arena.start"),
+    ("arena.targets=[[0.5, 0.0]]", "within control.capture_m of the start"),
+    ("arena.obstacles=[[1.0, 1.0]]", "arena.obstacles[0]: must be [x, y, diameter]"),
+    ("mavlink.transport='tcp'", "mavlink.transport"),
+])
+def test_bad_geometry_is_refused_by_name(override: str, what: str) -> None:
+    with pytest.raises(ConfigError, match=what.replace("[", r"\[").replace("]", r"\]").replace("(", r"\(")
+                       .replace(")", r"\)")):
+        designs.load(EXP, overrides=[override])
+
+
+def test_a_vehicle_that_does_not_answer_is_a_clear_error() -> None:
+    from hil_sim.bridge import DroneBridge
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+
+    class _NoFirmware:
+        on_text = None
+
+    with pytest.raises(LinkTimeoutError, match="no MAVLink HEARTBEAT"):
+        DroneBridge(f"udpin:127.0.0.1:{port}", _NoFirmware(), connect_timeout_s=0.5)  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------------------------------------ reward and rule
+def test_reward_and_rule_are_eq_3_3_to_3_5() -> None:
+    c = designs.load(EXP).cfg
+    assert L.reward(c, 5.0, 3.0) == pytest.approx((5 - 3 + 1) / 3)  # came 2 m closer, 3 m away
+    assert L.reward(c, 5.0, 6.0) == 0.0  # 1 m further: nothing
+    assert L.reward(c, 1.5, 0.0) == pytest.approx(2.5 / 0.1)  # on the target: d_s' bounded by min_distance_m
+    q = np.zeros((3, 11))
+    q[1] = np.arange(11)
+    L.q_update(c, q, 0, 4, 1.0, 1)
+    assert q[0, 4] == pytest.approx(0.5 * (1.0 + 0.3 * 10))  # (1 - alpha) 0 + alpha (rew + gamma Qmax)
+    L.q_update(c, q, 0, 4, -2.0, None)
+    assert q[0, 4] == pytest.approx(0.5 * 2.0 + 0.5 * -2.0)  # terminal: no bootstrap
+
+
+# ------------------------------------------------------------------------------------------------ MAVLink path
+def _short_run(fw, transport: str, n: int = 4):
+    d, tr = _trainer(fw, f"mavlink.transport='{transport}'", f"schedule.episodes_per_target={n}",
+                     max_trials=n + 1)
+    traces = []
+
+    class Trace:
+        wants_ticks = True
+
+        def on_start(self, t): ...
+        def on_trial(self, t, r): ...
+        def on_boundary(self, t): ...
+        def on_end(self, t): ...
+
+        def on_tick(self, t, tick):
+            traces.append(tuple(tick.obs) + (tuple(tick.act.att),))
+
+    tr.callbacks.append(Trace())
+    tr._tick_callbacks.append(tr.callbacks[-1])
+    prog = tr.run()
+    tr.verify_tables()
+    frames = tr.rig.frames_in
+    tr.rig.close()
+    return d, prog, traces, frames, tr
+
+
+def test_inproc_and_udp_give_the_same_trajectory_bit_for_bit() -> None:
+    runs = {}
+    for transport in ("inproc", "udp"):
+        fw = _fw()
+        try:
+            runs[transport] = _short_run(fw, transport)
+        finally:
+            fw.close()
+    (da, pa, ta, fa, _), (db, pb, tb, fb, _) = runs["inproc"], runs["udp"]
+    assert len(ta) > 300 and ta == tb  # every tick's decoded telemetry and the firmware's angles
+    assert fa == fb >= 2 * len(ta)  # ATTITUDE + LOCAL_POSITION_NED each tick, decoded from MAVLink 2 frames
+    assert [r["reason"] for r in pa.trials] == [r["reason"] for r in pb.trials]
+    assert np.array_equal(da.q, db.q) and np.any(da.q != 0)
+    assert pa.updates == pb.updates > 0
+
+
+def test_sparse_fill_is_reported_and_the_firmware_holds_the_knowledge() -> None:
+    fw = _fw()
+    try:
+        d, prog, _, _, tr = _short_run(fw, "inproc", n=6)
+        fill = prog.extra["sparse_fill"]
+        cap = tr.sparse_capacity()
+        assert cap == 16384 // 28  # firmware/app/app.h: APP_SLOT_BYTES / stride of 11 actions
+        for t in range(3):
+            img = d.table_image(t)
+            rows = int(np.count_nonzero(np.any(img != 0, axis=1)))
+            assert fill[str(t)]["records"] == rows > 0 and fill[str(t)]["peak_records"] >= rows
+            assert fill[str(t)]["capacity"] == cap
+            # read back: the firmware's sparse records are the host's quantised knowledge, entry for entry
+            assert np.array_equal(fw.pull_sparse_table(t, rows, d.n_states, d.n_actions), img)
+    finally:
+        fw.close()
+
+
+def test_a_full_sparse_table_stops_the_run_with_a_clear_error() -> None:
+    fw = _fw()
+    try:
+        d, tr = _trainer(fw, "schedule.episodes_per_target=20", max_trials=20)
+        tr.sparse_capacity = lambda: 3  # type: ignore[method-assign]  # a firmware with a 3-record slot
+        with pytest.raises(TableFullError, match=r"sparse table 0 is full \(3 records of 3\)"):
+            tr.run()
+    finally:
+        fw.close()
+
+
+# ------------------------------------------------------------------------------------------------ selection parity
+@pytest.mark.parametrize("seed", [1, 7, 1234, 99991])
+def test_three_draws_are_the_references(seed: int) -> None:
+    """One decision from known tables: the firmware's roll, pitch, yaw indices are the reference's draws."""
+    fw = _fw()
+    try:
+        d, tr = _trainer(fw)
+        rng = np.random.default_rng(seed)
+        s0 = L.state_index(d.cfg, *d.cfg.start, 0.0, 0.0)
+        for t in range(3):
+            d.q[0, t, s0] = rng.integers(-4, 5, d.n_actions) * 0.25  # ties on purpose
+        tr.push_knowledge()
+        rig = tr.rig
+        eps = 0.5
+        fw.set_mode(M.Mode.LOCKSTEP, M.Policy.EPSILON_GREEDY, epsilon=eps, seed=seed, wait=False)
+        fw.episode(1, 0, d.cfg.targets[0])
+        rig.reset(options={"position": list(d.cfg.start), "altitude_m": 1.0})
+        tick = rig.tick()
+        assert tick.act.flags & M.ActDroneFlags.DECISION
+        got = [d.cfg.angle.index(a) for a in tick.act.att_si]
+        ref = mode_rng(seed)
+        want = [epsilon_greedy(ref, [int(v) for v in quantise(d.q[0, t, s0], 12)], eps)[0] for t in range(3)]
+        assert got == want
+        rig.close()
+    finally:
+        fw.close()
+
+
+# ------------------------------------------------------------------------------------------------ learning
+def test_learns_to_reach_and_hold_the_first_target(tmp_path: Path) -> None:
+    """A short schedule (target 1 only) through the native firmware and the MAVLink vehicle: the greedy episode
+    after learning reaches the capture circle, the PD holds it within 0.2 m, no collision, never out of range."""
+    need(build_dir("native") / "mflc_fw", "native firmware")
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "mflc.cli", "train", str(EXP), "--out", str(out), "--no-progress",
+                        "--set", "arena.targets=[[8.0, 0.0]]", "--set", f"schedule.episodes_per_target={SHORT}"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=1500)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((out / "results.json").read_text())
+    print("\n" + r.stdout)
+    t = res["targets"][0]
+    assert t["reached"] and t["held"] and t["collisions"] == 0 and t["out_of_range"] == 0, t
+    assert t["final_error_m"] <= 0.2 and t["time_s"] < 30
+    assert t["path_length_m"] >= t["straight_line_m"] - 1.0
+    for f in ("paths.png", "trace_target1.png", "windows.png", "greedy_traces.json", "firmware_table_2.npy"):
+        assert (out / f).stat().st_size > 0, f
+    for k in ("0", "1", "2"):
+        assert 0 < res["sparse_fill"][k]["peak_records"] <= res["sparse_fill"][k]["capacity"]
+
+
+SHORT = 150
