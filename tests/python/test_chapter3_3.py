@@ -209,7 +209,7 @@ def test_learns_to_reach_and_hold_the_first_target(tmp_path: Path) -> None:
     """A short schedule (target 1 only) through the native firmware and the MAVLink vehicle: the greedy episode
     after learning reaches the capture circle, the PD holds it within 0.2 m, no collision, never out of range."""
     need(build_dir("native") / "mflc_fw", "native firmware")
-    out = tmp_path / "run"
+    out = tmp_path / "runs" / "d2_drone_obstacles" / "native"
     r = subprocess.run([sys.executable, "-m", "mflc.cli", "train", str(EXP), "--out", str(out), "--no-progress",
                         "--set", "arena.targets=[[8.0, 0.0]]", "--set", f"schedule.episodes_per_target={SHORT}"],
                        cwd=ROOT, capture_output=True, text=True, timeout=1500)
@@ -224,6 +224,39 @@ def test_learns_to_reach_and_hold_the_first_target(tmp_path: Path) -> None:
         assert (out / f).stat().st_size > 0, f
     for k in ("0", "1", "2"):
         assert 0 < res["sparse_fill"][k]["peak_records"] <= res["sparse_fill"][k]["capacity"]
+    rep = tmp_path / "REPORT.md"
+    r = subprocess.run([sys.executable, "-m", "mflc.cli", "report", "--runs", str(tmp_path / "runs"), "--out", str(rep)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    text = rep.read_text()
+    assert "## Chapter 3.3: the drone among obstacles" in text and "| T1 | (8, 0) | yes |" in text
 
 
 SHORT = 150
+
+
+def _train(out: Path, firmware: str, *sets: str) -> dict:
+    r = subprocess.run([sys.executable, "-m", "mflc.cli", "train", str(EXP), "--out", str(out), "--no-progress",
+                        "--firmware", firmware, *sum((["--set", s] for s in sets), [])],
+                       cwd=ROOT, capture_output=True, text=True, timeout=1500)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads((out / "results.json").read_text())
+
+
+@pytest.mark.qemu
+def test_qemu_image_learns_the_same_tables_bit_for_bit(tmp_path: Path) -> None:
+    """A shortened schedule (2 targets x 3 learning episodes + 1 greedy) natively and on the STM32F405 image."""
+    need(build_dir("native") / "mflc_fw", "native firmware")
+    need(build_dir("stm32") / "mflc_fw.elf", "STM32F405 image")
+    sets = ("arena.targets=[[8.0, 0.0], [-8.0, 8.0]]", "schedule.episodes_per_target=3")
+    a = _train(tmp_path / "nat", "native", *sets)
+    b = _train(tmp_path / "qemu", "qemu", *sets)
+    assert a["trials"] == b["trials"] == 8 and a["updates"] == b["updates"] > 0
+    with np.load(tmp_path / "nat" / "knowledge.npz") as x, np.load(tmp_path / "qemu" / "knowledge.npz") as y:
+        assert np.array_equal(x["q"], y["q"]) and np.any(x["q"] != 0)
+    for f in ("firmware_table.npy", "firmware_table_1.npy", "firmware_table_2.npy"):
+        assert np.array_equal(np.load(tmp_path / "nat" / f), np.load(tmp_path / "qemu" / f))
+    assert a["firmware_tables_crc32"] == b["firmware_tables_crc32"]
+    ta = json.loads((tmp_path / "nat" / "trials.json").read_text())
+    tb = json.loads((tmp_path / "qemu" / "trials.json").read_text())
+    assert [t["path_length_m"] for t in ta] == [t["path_length_m"] for t in tb]

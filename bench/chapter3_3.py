@@ -1,0 +1,76 @@
+"""Chapter 3.3 training throughput: the drone among obstacles (D2 drone) through the native firmware and the
+built-in MAVLink vehicle in lockstep (MAVLink 2 frames in-process). Figures: wall time, simulated seconds per wall
+second (goal 200x) and ticks per second of the run, beside this machine's CartPole-v1 step rate measured in the
+same process (the issue's alternative goal: 0.2 of it); with --episodes N per target only N learning episodes
+(and the full schedule's wall time extrapolated). Measures, never fails on time.
+
+    .venv/bin/python bench/chapter3_3.py [--episodes N] [--targets K] [--seed S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from common import print_results, result, write_result
+
+from mflc.cli import run_training
+
+EXP = "d2_drone_obstacles"
+
+
+def cartpole_steps_per_s(seconds: float = 2.0) -> float:
+    """gymnasium CartPole-v1 single-environment steps per second (random actions, resets at episode ends)."""
+    import gymnasium as gym
+
+    env = gym.make("CartPole-v1")
+    env.reset(seed=0)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        for _ in range(1000):
+            _, _, term, trunc, _ = env.step(n & 1)
+            n += 1
+            if term or trunc:
+                env.reset()
+    return n / (time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=None, help="learning episodes per target (default: the file's)")
+    ap.add_argument("--targets", type=int, default=6, help="run the first K targets (default 6)")
+    ap.add_argument("--seed", type=int, default=None)
+    a = ap.parse_args(argv)
+    sets = [] if a.episodes is None else [f"schedule.episodes_per_target={a.episodes}"]
+    out: list[dict] = []
+    ref = cartpole_steps_per_s()
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        from mflc import designs
+
+        d = designs.load(designs.find_experiment(EXP), overrides=sets)
+        s, _ = run_training(EXP, "native", trials=a.targets * d.per_target, seed=a.seed, out=Path(tmp) / "run",
+                            progress=False, quiet=True, pin="auto", overrides=sets)
+        wall = time.perf_counter() - t0
+    ticks_per_s = s["ticks"] / s["wall_time_s"]
+    label = f"{s['trials']} episodes ({a.targets} targets)"
+    out.append(result(f"drone {label}: wall time", wall, "s", "native", episodes=s["trials"],
+                      reached=s["reached"], collisions=s["collisions"], out_of_range=s["out_of_range"]))
+    out.append(result(f"drone {label}: simulated seconds per wall second", s["sim_seconds_per_wall_second"], "x",
+                      "native"))
+    out.append(result(f"drone {label}: ticks per second", ticks_per_s, "1/s", "native"))
+    out.append(result("CartPole-v1 steps per second (same process)", ref, "1/s", "host"))
+    out.append(result("drone ticks per second / CartPole-v1 steps per second", ticks_per_s / ref, "ratio", "native"))
+    full = 6 * d.cfg.episodes_per_target if a.episodes is not None else None
+    if full is not None:
+        per_ep = s["wall_time_s"] / max(1, s["trials"])
+        out.append(result(f"drone full schedule extrapolated (episodes of this run's mean length)",
+                          per_ep * 6 * (designs.load(designs.find_experiment(EXP)).per_target), "s", "native"))
+    print_results(out)
+    write_result("chapter3_3", out, ["lockstep, native firmware, built-in MAVLink vehicle in-process; see docs/BENCHMARKS.md"])
+
+
+if __name__ == "__main__":
+    main()
