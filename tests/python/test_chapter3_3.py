@@ -64,7 +64,7 @@ def test_experiment_file_is_the_seeds() -> None:
 
 @pytest.mark.parametrize("override, what", [
     ("arena.obstacles=[[0.3, 0.0, 1.0]]", "overlaps arena.start"),
-    ("arena.obstacles=[[8.0, 0.5, 1.0]]", "overlaps arena.targets[0]"),
+    ("arena.obstacles=[[6.0, 0.5, 1.0]]", "overlaps arena.targets[0]"),
     ("arena.targets=[[12.0, 0.0]]", "arena.targets[0]: (12, 0) m is outside the state range"),
     ("arena.start=[0.0, -11.0]", "arena.start"),
     ("arena.targets=[[0.5, 0.0]]", "within control.capture_m of the start"),
@@ -211,7 +211,7 @@ def test_learns_to_reach_and_hold_the_first_target(tmp_path: Path) -> None:
     need(build_dir("native") / "mflc_fw", "native firmware")
     out = tmp_path / "runs" / "d2_drone_obstacles" / "native"
     r = subprocess.run([sys.executable, "-m", "mflc.cli", "train", str(EXP), "--out", str(out), "--no-progress",
-                        "--set", "arena.targets=[[8.0, 0.0]]", "--set", f"schedule.episodes_per_target={SHORT}"],
+                        "--set", "arena.targets=[[6.0, 0.0]]", "--set", f"schedule.episodes_per_target={SHORT}"],
                        cwd=ROOT, capture_output=True, text=True, timeout=1500)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads((out / "results.json").read_text())
@@ -229,7 +229,7 @@ def test_learns_to_reach_and_hold_the_first_target(tmp_path: Path) -> None:
                        cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     text = rep.read_text()
-    assert "## Chapter 3.3: the drone among obstacles" in text and "| T1 | (8, 0) | yes |" in text
+    assert "## Chapter 3.3: the drone among obstacles" in text and "| T1 | (6, 0) | yes |" in text
 
 
 SHORT = 150
@@ -248,7 +248,7 @@ def test_qemu_image_learns_the_same_tables_bit_for_bit(tmp_path: Path) -> None:
     """A shortened schedule (2 targets x 3 learning episodes + 1 greedy) natively and on the STM32F405 image."""
     need(build_dir("native") / "mflc_fw", "native firmware")
     need(build_dir("stm32") / "mflc_fw.elf", "STM32F405 image")
-    sets = ("arena.targets=[[8.0, 0.0], [-8.0, 8.0]]", "schedule.episodes_per_target=3")
+    sets = ("arena.targets=[[6.0, 0.0], [-6.0, 6.0]]", "schedule.episodes_per_target=3")
     a = _train(tmp_path / "nat", "native", *sets)
     b = _train(tmp_path / "qemu", "qemu", *sets)
     assert a["trials"] == b["trials"] == 8 and a["updates"] == b["updates"] > 0

@@ -137,3 +137,93 @@ def check_geometry(cfg: D2DroneConfig, where: str, body_radius_m: float) -> None
     if math.hypot(cfg.start[0] - cfg.targets[0][0], cfg.start[1] - cfg.targets[0][1]) < 0 or any(
             math.hypot(cfg.start[0] - tx, cfg.start[1] - ty) <= cfg.capture_m for tx, ty in cfg.targets):
         raise ConfigError(f"{where}: arena.targets: a target lies within control.capture_m of the start")
+
+
+# ---------------------------------------------------------------------------------------------- the float reference
+def run_reference(cfg: D2DroneConfig, plant: Any, target: int, seed: int, *, first_trial: int = 0,
+                  episodes: int | None = None, on_episode: Any = None) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    """The same rules on dense float tables without the firmware: one target's learning episodes then its greedy
+    episodes, on the exact plant (``plant``: the rig factory's ``plant(spec)``, a Quadrotor), the firmware's
+    recognition (mm-resolution measurements, nearest grid point), decision timing (the first tick and every
+    ``renew_s``), capture with the latch, and draws (PCG32 seeded with ``trial_seed(seed, k)``, epsilon-greedy on the
+    int16 images, roll, pitch, yaw in that order). Trial k of the target is global trial ``first_trial + k``.
+
+    Returns the three dense knowledges (3, n_states, n_actions) and one record per episode (``reached``,
+    ``held``, ``collision``, ``out_of_range``, ``time_s``, ``final_error_m``)."""
+    from mflc.learning.policy import epsilon_greedy, greedy, mode_rng, roulette, trial_seed
+    from mflc.learning.rules import quantise
+
+    n_eps = cfg.episodes_per_target if episodes is None else episodes
+    q = np.zeros((3, cfg.n_states, cfg.angle.n))
+    tx, ty = cfg.targets[target]
+    renew = int(round(cfg.renew_s / 0.01))
+    n_ticks = int(round(cfg.episode_time_s / 0.01))
+    lim = cfg.max_angle_rad
+    radius = float(plant.params.body_radius_m)
+    records = []
+    for j in range(n_eps + cfg.eval_episodes):
+        learning = j < n_eps
+        rng = mode_rng(trial_seed(seed, first_trial + j))
+        pol = cfg.policy if learning else cfg.eval_policy
+        plant.reset(options={"position": list(cfg.start), "altitude_m": cfg.altitude_m})
+        att = (0.0, 0.0, 0.0)
+        prev: tuple[int, list[int], float] | None = None
+        captured_at = None
+        since = renew
+        started = False
+        event = None
+        for k in range(n_ticks):
+            x, y = round(plant.x * 1000) / 1000, round(plant.y * 1000) / 1000
+            vx, vy = round(plant.vx * 1000) / 1000, round(plant.vy * 1000) / 1000
+            d = math.isqrt(int(round((tx - x) * 1000)) ** 2 + int(round((ty - y) * 1000)) ** 2) / 1000
+            s = state_index(cfg, x, y, vx, vy)
+            if captured_at is not None or math.hypot(tx - x, ty - y) < cfg.capture_m:
+                if captured_at is None:
+                    captured_at = k + 1
+                    if prev is not None and learning:
+                        for t in range(3):
+                            q_update(cfg, q[t], prev[0], prev[1][t], reward(cfg, prev[2], d), None)
+                    prev = None
+                    if learning and cfg.end_at_capture:
+                        break
+                pitch = max(-lim, min(lim, -cfg.pd_kp * (tx - x) + cfg.pd_kd * vx))
+                roll = max(-lim, min(lim, cfg.pd_kp * (ty - y) - cfg.pd_kd * vy))
+                att = (roll, pitch, cfg.yaw_hold_rad)
+                if not cfg.pd_latch and math.hypot(tx - x, ty - y) >= cfg.capture_m:
+                    captured_at, started = None, False
+            elif not started or since >= renew:
+                started, since = True, 0
+                acts = []
+                for t in range(3):
+                    row = [int(v) for v in quantise(q[t, s], 12)]
+                    if pol == "greedy":
+                        acts.append(greedy(row))
+                    elif pol == "epsilon":
+                        acts.append(epsilon_greedy(rng, row, cfg.epsilon)[0])
+                    else:
+                        acts.append(roulette(rng, row, 1))
+                if prev is not None and learning:
+                    for t in range(3):
+                        q_update(cfg, q[t], prev[0], prev[1][t], reward(cfg, prev[2], d), s)
+                prev = (s, acts, d)
+                att = tuple(max(-lim, min(lim, cfg.angle.value(a))) for a in acts)  # type: ignore[assignment]
+            since += 1
+            plant.step({"roll": att[0], "pitch": att[1], "yaw": att[2], "altitude_m": cfg.altitude_m})
+            if clearance_m(cfg.obstacles, plant.x, plant.y, radius) < 0:
+                event = "collision"
+            elif abs(plant.x) > cfg.bounds_m or abs(plant.y) > cfg.bounds_m:
+                event = "range"
+            if event is not None:
+                break
+        if prev is not None and learning:
+            for t in range(3):
+                q_update(cfg, q[t], prev[0], prev[1][t], cfg.reward_fail if event else cfg.reward_timeout, None)
+        final = math.hypot(tx - plant.x, ty - plant.y)
+        rec = {"episode": j, "learning": learning, "reached": captured_at is not None and event is None,
+               "held": captured_at is not None and event is None and final <= cfg.hold_tolerance_m,
+               "collision": event == "collision", "out_of_range": event == "range",
+               "time_s": None if captured_at is None else captured_at * 0.01, "final_error_m": final}
+        records.append(rec)
+        if on_episode is not None:
+            on_episode(rec)
+    return q, records
