@@ -157,8 +157,11 @@ def write_run(design: Any, fw: Any, prog: Any, summary: dict[str, Any], run_dir:
         np.save(run_dir / f"table_q3_12{suffix}.npy", img)
         # the firmware's own table, read back: what the board would keep running
         if spec.sparse:  # the records of the rows that differ from the default (the final push compacted them)
-            n_rec = int(np.count_nonzero(np.any(img != 0, axis=1)))
-            fw_table = fw.pull_sparse_table(spec.table_id, n_rec, spec.n_states, spec.n_actions)
+            from mflc.learning.rules import quantise
+
+            dflt = int(quantise(spec.default_value, spec.frac_bits))
+            n_rec = int(np.count_nonzero(np.any(img != dflt, axis=1)))
+            fw_table = fw.pull_sparse_table(spec.table_id, n_rec, spec.n_states, spec.n_actions, default_value=dflt)
         else:
             fw_table = fw.pull_table(spec.table_id, spec.n_states, spec.n_actions)
         np.save(run_dir / f"firmware_table{suffix}.npy", fw_table)

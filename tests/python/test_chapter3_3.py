@@ -106,8 +106,8 @@ def test_reward_and_rule_are_eq_3_3_to_3_5() -> None:
 
 
 # ------------------------------------------------------------------------------------------------ MAVLink path
-def _short_run(fw, transport: str, n: int = 4):
-    d, tr = _trainer(fw, f"mavlink.transport='{transport}'", f"schedule.episodes_per_target={n}",
+def _short_run(fw, transport: str, n: int = 4, *sets: str):
+    d, tr = _trainer(fw, f"mavlink.transport='{transport}'", f"schedule.episodes_per_target={n}", *sets,
                      max_trials=n + 1)
     traces = []
 
@@ -147,20 +147,25 @@ def test_inproc_and_udp_give_the_same_trajectory_bit_for_bit() -> None:
     assert pa.updates == pb.updates > 0
 
 
-def test_sparse_fill_is_reported_and_the_firmware_holds_the_knowledge() -> None:
+@pytest.mark.parametrize("initial_q", [0.0, 1.5])
+def test_sparse_fill_is_reported_and_the_firmware_holds_the_knowledge(initial_q: float) -> None:
+    """The tables as the host holds them, quantised, are the firmware's (absent states read the initial knowledge,
+    the sparse default value); the fill counts the rows that differ from it."""
     fw = _fw()
     try:
-        d, prog, _, _, tr = _short_run(fw, "inproc", n=6)
+        d, prog, _, _, tr = _short_run(fw, "inproc", 6, f"learning.initial_q={initial_q}")
         fill = prog.extra["sparse_fill"]
         cap = tr.sparse_capacity()
         assert cap == 16384 // 28  # firmware/app/app.h: APP_SLOT_BYTES / stride of 11 actions
+        dflt = int(quantise(initial_q, 12))
         for t in range(3):
             img = d.table_image(t)
-            rows = int(np.count_nonzero(np.any(img != 0, axis=1)))
+            assert img[0, 0] == dflt  # a state never visited
+            rows = int(np.count_nonzero(np.any(img != dflt, axis=1)))
             assert fill[str(t)]["records"] == rows > 0 and fill[str(t)]["peak_records"] >= rows
             assert fill[str(t)]["capacity"] == cap
             # read back: the firmware's sparse records are the host's quantised knowledge, entry for entry
-            assert np.array_equal(fw.pull_sparse_table(t, rows, d.n_states, d.n_actions), img)
+            assert np.array_equal(fw.pull_sparse_table(t, rows, d.n_states, d.n_actions, dflt), img)
     finally:
         fw.close()
 
@@ -233,6 +238,22 @@ def test_learns_to_reach_and_hold_the_first_target(tmp_path: Path) -> None:
 
 
 SHORT = 150
+
+
+def test_float_reference_reaches_the_same_target() -> None:
+    """The host-side dense float reference (the same rules, recognition, timing and draws, no firmware) on the same
+    short schedule reaches and holds target 1 too (the same figure as the firmware's sparse tables; the trajectories
+    are not bit-identical: the reference steps the exact plant, the firmware sees float32 MAVLink telemetry)."""
+    from mflc.rig import rig_factory
+
+    d = designs.load(EXP, overrides=["arena.targets=[[6.0, 0.0]]", f"schedule.episodes_per_target={SHORT}"])
+    plant = rig_factory("drone").plant(d.rig_spec(), seed=0)
+    q, recs = L.run_reference(d.cfg, plant, 0, d.seed)
+    ev = recs[-1]
+    assert not ev["learning"] and ev["reached"] and ev["held"] and not ev["collision"] and not ev["out_of_range"], ev
+    assert q.shape == (3, 11 ** 4, 11) and sum(r["reached"] for r in recs[:-1]) > 0
+    # dense tables, but only the visited rows differ from 0: the firmware's sparse form holds them all
+    assert max(int(np.count_nonzero(np.any(q[t] != 0, axis=1))) for t in range(3)) <= 16384 // 28
 
 
 def _train(out: Path, firmware: str, *sets: str) -> dict:

@@ -38,6 +38,8 @@ class TableSpec:
     disc_hash: int
     frac_bits: int = 12
     sparse: bool = False
+    #: sparse: the value every state without a record reads (the initial knowledge), in table units
+    default_value: float = 0.0
 
 
 @dataclass(frozen=True)

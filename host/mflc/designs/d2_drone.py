@@ -60,6 +60,7 @@ _SCHEMA: X.Schema = [
     ("recognition.angle_axis", "angle_axis", "axis", None, ""),
     ("learning.alpha", "alpha", "num", lambda v: 0 < v <= 1, "must be in (0, 1]"),
     ("learning.gamma", "gamma", "num", lambda v: 0 <= v < 1, "must be in [0, 1)"),
+    ("learning.initial_q", "initial_q", "num", lambda v: -8 <= v < 8, "must be in [-8, 8) (Q3.12)"),
     ("rewards.failure", "reward_fail", "num", None, ""),
     ("rewards.timeout", "reward_timeout", "num", None, ""),
     ("rewards.min_distance_m", "min_distance_m", "num", _pos, "must be > 0"),
@@ -128,7 +129,7 @@ class D2Drone(Design):
         super().__init__(cfg, cfg.seed if seed is None else seed)
         self.n_states = cfg.n_states
         self.n_actions = cfg.angle.n
-        self.q = np.zeros((len(cfg.targets), 3, self.n_states, self.n_actions))
+        self.q = np.full((len(cfg.targets), 3, self.n_states, self.n_actions), cfg.initial_q)
         self.per_target = cfg.episodes_per_target + cfg.eval_episodes
         self.n_op = int(round(cfg.episode_time_s / 0.01))
         self.current = 0
@@ -139,7 +140,8 @@ class D2Drone(Design):
     # ------------------------------------------------------------------ knowledge and firmware
     @property
     def tables(self) -> list[TableSpec]:
-        return [TableSpec(t, self.n_states, self.n_actions, self._hash, FRAC_BITS, sparse=True) for t in range(3)]
+        return [TableSpec(t, self.n_states, self.n_actions, self._hash, FRAC_BITS, sparse=True,
+                          default_value=self.cfg.initial_q) for t in range(3)]
 
     def table(self, table_id: int) -> np.ndarray:
         return self.q[self.current, table_id]

@@ -41,6 +41,7 @@ class D2DroneConfig:
     angle_axis: tuple[float, float, float]
     alpha: float
     gamma: float
+    initial_q: float
     reward_fail: float
     reward_timeout: float
     min_distance_m: float
@@ -154,7 +155,7 @@ def run_reference(cfg: D2DroneConfig, plant: Any, target: int, seed: int, *, fir
     from mflc.learning.rules import quantise
 
     n_eps = cfg.episodes_per_target if episodes is None else episodes
-    q = np.zeros((3, cfg.n_states, cfg.angle.n))
+    q = np.full((3, cfg.n_states, cfg.angle.n), cfg.initial_q)
     tx, ty = cfg.targets[target]
     renew = int(round(cfg.renew_s / 0.01))
     n_ticks = int(round(cfg.episode_time_s / 0.01))

@@ -86,6 +86,7 @@ class Trainer:
         #: sparse tables: the states that hold a record in the firmware (pushed rows + rows Q updates inserted)
         self._records: dict[int, set[int]] = {t.table_id: set() for t in design.tables if t.sparse}
         self._peak: dict[int, int] = {t: 0 for t in self._records}
+        self._default = {t.table_id: int(quantise(t.default_value, t.frac_bits)) for t in design.tables}
         self._stop = False
 
     # ------------------------------------------------------------------ set-up
@@ -153,7 +154,8 @@ class Trainer:
     def _push_sparse(self, spec: Any, version: int, only_if_different: bool) -> int:
         tid = spec.table_id
         image = self.design.table_image(tid)
-        rows = {int(s): image[s] for s in np.flatnonzero(np.any(image != 0, axis=1))}
+        dflt = self._default[tid]
+        rows = {int(s): image[s] for s in np.flatnonzero(np.any(image != dflt, axis=1))}
         cap = self.sparse_capacity()
         if cap is not None and len(rows) > cap:
             raise TableFullError(f"{self.design.name}: table {tid} has {len(rows)} rows that differ from the default, "
@@ -165,18 +167,19 @@ class Trainer:
             return max(version, st.active_version)
         version = max(version, st.active_version + 1)
         st = self.fw.push_sparse_table(tid, rows, n_states=spec.n_states, n_actions=spec.n_actions, version=version,
-                                       disc_hash=spec.disc_hash, frac_bits=spec.frac_bits)
+                                       disc_hash=spec.disc_hash, default_value=dflt, frac_bits=spec.frac_bits)
         if st.state != M.TableState.READY:
             raise MflcError(f"table {tid} transfer not accepted: {st}")
         self._records[tid] = set(rows)
         self._peak[tid] = max(self._peak[tid], len(rows))
         return version
 
-    def _insert_record(self, tid: int, s: int) -> None:
-        """A Q update to a state without a record inserts one in the firmware: refused here, with the reason,
-        when the slot is full (the firmware would refuse it too: an update must never be lost silently)."""
+    def _insert_record(self, tid: int, s: int, value: int) -> None:
+        """A Q update to a state without a record inserts one in the firmware (unless the value is the default,
+        which an absent state reads already): refused here, with the reason, when the slot is full (the firmware
+        would refuse it too: an update must never be lost silently)."""
         recs = self._records[tid]
-        if s in recs:
+        if s in recs or value == self._default[tid]:
             return
         cap = self.sparse_capacity()
         if cap is not None and len(recs) >= cap:
@@ -324,9 +327,9 @@ class Trainer:
         ended = None
         for e in exps:
             for table_id, s, a in d.learn(e, learn):
-                if table_id in self._records:
-                    self._insert_record(table_id, s)
                 value = int(quantise(d.table(table_id)[s, a], self._frac_bits[table_id]))
+                if table_id in self._records:
+                    self._insert_record(table_id, s, value)
                 self.fw.q_update(table_id, s, a, value)
                 self.prog.updates += 1
             if d.is_terminal(e):
