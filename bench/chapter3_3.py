@@ -21,9 +21,13 @@ from mflc.cli import run_training
 EXP = "d2_drone_obstacles"
 
 
-def cartpole_steps_per_s(seconds: float = 2.0) -> float:
-    """gymnasium CartPole-v1 single-environment steps per second (random actions, resets at episode ends)."""
-    import gymnasium as gym
+def cartpole_steps_per_s(seconds: float = 2.0) -> float | None:
+    """gymnasium CartPole-v1 single-environment steps per second (alternating actions, resets at episode ends);
+    None when gymnasium is not installed (pip install gymnasium)."""
+    try:
+        import gymnasium as gym
+    except ImportError:
+        return None
 
     env = gym.make("CartPole-v1")
     env.reset(seed=0)
@@ -62,7 +66,8 @@ def main(argv: list[str] | None = None) -> None:
                       "native"))
     out.append(result(f"drone {label}: ticks per second", ticks_per_s, "1/s", "native"))
     out.append(result("CartPole-v1 steps per second (same process)", ref, "1/s", "host"))
-    out.append(result("drone ticks per second / CartPole-v1 steps per second", ticks_per_s / ref, "ratio", "native"))
+    out.append(result("drone ticks per second / CartPole-v1 steps per second",
+                      None if ref is None else ticks_per_s / ref, "ratio", "native"))
     full = 6 * d.cfg.episodes_per_target if a.episodes is not None else None
     if full is not None:
         per_ep = s["wall_time_s"] / max(1, s["trials"])
