@@ -51,3 +51,8 @@ class TableError(MflcError):
 
 class ConfigError(MflcError, ValueError):
     """An experiment file, a configuration or an argument is invalid (the message names the key or value)."""
+
+
+class TableFullError(TableError):
+    """A sparse table would need more records than the firmware's slot holds: the learning stops with this error
+    (never a silent loss of an update)."""
