@@ -20,8 +20,9 @@ Two ways to run (docs/HIL.md):
   As fast as both sides go, and deterministic: same seeds, same trajectory, on a clean or a noisy line.
 - **Real time** (:meth:`run_realtime`): the firmware in FREE_RUN mode ticks on its own 100 Hz timer with
   the latest sensor frame; the bridge sends sensor frames at 100 Hz of wall-clock time (sleeping to an
-  absolute deadline minus ``spin_s``, then spinning), applies the latest actuator command, and measures
-  the jitter of the actuator frames' arrival (:class:`RealtimeStats`).
+  absolute deadline minus ``spin_s``, then spinning) in step with the firmware's tick (``sync_age_s``),
+  applies the latest actuator command, and measures the jitter of the actuator frames' arrival
+  (:class:`RealtimeStats`).
 
 Either way the bridge sends HEARTBEAT every ``heartbeat_every`` ticks (sensor frames do not count as host
 traffic for the firmware's failsafe; keep ``heartbeat_every`` below ``failsafe_ticks / 2``).
@@ -212,10 +213,19 @@ class _Bridge:
 
     def run_realtime(self, seconds: float, *, policy: M.Policy = M.Policy.GREEDY, epsilon: float = 0.0,
                      seed: int = 0, spin_s: float = 0.001, restore_mode: M.Mode = M.Mode.LOCKSTEP,
-                     callback: Callable[[int, M.Message | None], None] | None = None) -> RealtimeStats:
+                     callback: Callable[[int, M.Message | None], None] | None = None,
+                     sync_age_s: float | None = 0.005) -> RealtimeStats:
         """Real-time HIL for ``seconds``: the firmware in FREE_RUN on its own 100 Hz timer, sensor frames at
         100 Hz of wall-clock time, the latest actuator command applied each period. Puts the firmware in
-        ``restore_mode`` afterwards. ``callback(tick, latest_act)`` runs once per period (keep it short)."""
+        ``restore_mode`` afterwards. ``callback(tick, latest_act)`` runs once per period (keep it short).
+
+        ``sync_age_s``: the rig samples in step with the firmware's tick, as a real rig's ADC triggered by the
+        control timer does: the period's deadlines are shifted until the firmware answers a sensor frame this long
+        after it was sent (the frame arrives a few ms before the firmware's tick, and the answer well before the
+        rig's next period, so a reading is never a whole period older than the model's latency). The first
+        answer sets the phase; later answers trim it by at most 1 ms per period (the two clocks drift). ``None``:
+        the rig keeps its own free phase (a reading is then 0-10 ms older, depending on where the two clocks
+        happen to lie)."""
         fw = self.fw
         self._sync()
         fw.set_mode(M.Mode.FREE_RUN, policy, epsilon=epsilon, seed=seed)
@@ -229,9 +239,11 @@ class _Bridge:
         latest: M.Message | None = None
         texts: list[str] = []
         start_tick = self.tick_no
+        new_age: float | None = None  # the age of the latest newly answered frame, for the phase lock
+        locked = False
 
         def collect() -> None:
-            nonlocal received, repeated, n_exp, last_tick, latest
+            nonlocal received, repeated, n_exp, last_tick, latest, new_age
             now = time.perf_counter()
             for m in fw.drain((self.act_type, M.ExperienceMsg)):
                 if isinstance(m, M.ExperienceMsg):
@@ -245,11 +257,19 @@ class _Bridge:
                 if t == last_tick:
                     repeated += 1
                 last_tick = t
-                first_answer.setdefault(t, now)
+                if t not in first_answer:
+                    first_answer[t] = now
+                    if t in sent_at and now >= sent_at[t]:
+                        new_age = now - sent_at[t]
 
         t0 = time.perf_counter() + 0.005
         try:
             for k in range(n):
+                if sync_age_s is not None and new_age is not None:
+                    err = new_age - sync_age_s
+                    t0 += err if not locked else max(-0.001, min(0.001, 0.3 * err))
+                    locked = True
+                    new_age = None
                 deadline = t0 + k * TICK_S
                 while True:  # sleep (woken by arriving frames) until deadline - spin_s, then spin
                     left = deadline - time.perf_counter()

@@ -311,7 +311,8 @@ class Trainer:
             rec = d.end_trial(k, ended, plan, prog)
             if rec is not None:
                 rec["realtime"] = {key: stats.as_dict()[key] for key in ("sent", "answered", "jitter_median_ms",
-                                                                          "jitter_p99_ms", "age_median_ms")}
+                                                                          "jitter_p99_ms", "age_median_ms",
+                                                                          "age_p99_ms")}
                 prog.trials.append(rec)
                 d.trial_finished(rec, prog)
                 for c in self.callbacks:
