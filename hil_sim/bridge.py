@@ -37,7 +37,7 @@ import math
 import os
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -47,10 +47,12 @@ from mflc.errors import ConfigError, LinkTimeoutError
 from mflc.link.client import FirmwareClient
 from mflc.protocol import messages as M
 from mflc.rig import Tick
+from mflc.tracking import PoseFilter
 
 from .plants.cart_pendulum import CartPendulum, wrap_angle
-from .plants.robot import MobileRobot, bearing_to, distance_to, nearest_obstacle
+from .plants.robot import FieldMap, MobileRobot, bearing_to, distance_to, nearest_obstacle
 from .sensors import SensorModel
+from .tracker import ExternalTracker
 
 __all__ = [
     "CartBridge",
@@ -59,6 +61,7 @@ __all__ = [
     "RealtimeStats",
     "RobotBridge",
     "StepResult",
+    "TrackingErrors",
     "enu_from_ned",
     "ned_from_enu",
 ]
@@ -397,6 +400,33 @@ _DRONE_FAILSAFE = int(M.ActDroneFlags.FAILSAFE)
 
 # ====================================================================================================== robot
 
+#: HIL_ROBOT.obst_dist when there is no obstacle (or it is further): the frame's field holds up to 32.767 m
+OBSTACLE_FAR_M = 30.0
+
+
+@dataclass
+class TrackingErrors:
+    """Position errors against the true pose, per control tick: the raw tracker's last frame (what the firmware
+    would see without the filter) and the filter's output (what it sees)."""
+
+    n: int = 0
+    raw_sq_m2: float = 0.0
+    filtered_sq_m2: float = 0.0
+
+    def add(self, true_pose: Sequence[float], raw: Sequence[float], filtered: Sequence[float]) -> None:
+        self.n += 1
+        self.raw_sq_m2 += (raw[0] - true_pose[0]) ** 2 + (raw[1] - true_pose[1]) ** 2
+        self.filtered_sq_m2 += (filtered[0] - true_pose[0]) ** 2 + (filtered[1] - true_pose[1]) ** 2
+
+    def rms(self) -> dict[str, float]:
+        """RMS position errors, m (raw tracker held between frames, and filtered)."""
+        if self.n == 0:
+            return {"ticks": 0, "raw_rms_m": math.nan, "filtered_rms_m": math.nan}
+        return {"ticks": self.n, "raw_rms_m": math.sqrt(self.raw_sq_m2 / self.n),
+                "filtered_rms_m": math.sqrt(self.filtered_sq_m2 / self.n)}
+
+
+
 
 class RobotBridge(_Bridge):
     """Mobile robot (D3) on HIL_ROBOT / ACT_ROBOT.
@@ -414,17 +444,24 @@ class RobotBridge(_Bridge):
     sensor_type = M.HilRobotMsg
     act_type = M.ActRobotMsg
 
+    kind = "robot"
+
     def __init__(self, plant: MobileRobot, fw: FirmwareClient, goal: Sequence[float],
-                 sensors: SensorModel | None = None, heartbeat_every: int = 20, *, start_tick: int = 0) -> None:
+                 sensors: SensorModel | None = None, heartbeat_every: int = 20, *, start_tick: int = 0,
+                 tracker: ExternalTracker | None = None, pose_filter: PoseFilter | None = None) -> None:
         super().__init__(fw, heartbeat_every, start_tick)
         if sensors is not None and sensors.n_channels != 3:
             raise ConfigError("the robot sensor model needs 3 channels (x, y, heading)")
+        if (tracker is None) != (pose_filter is None):
+            raise ConfigError("the robot rig needs both an external tracker and the host's pose filter, or neither")
         self.plant = plant
         self.sensors = sensors
+        self.tracker = tracker
+        self.pose_filter = pose_filter
+        self.dt_s = plant.params.dt_s
+        self.field_map = plant.field  # the map with its obstacles (reset may run a trial without them)
         self.goal = (float(goal[0]), float(goal[1]))
         self.obs = plant.observation()
-        fix = plant.tracker.measure(plant.pose)
-        self.tracked = np.asarray(fix if fix is not None else self.obs, dtype=float)
         self.command: tuple[float, float] | None = None  # (rotation, travel) being executed
         self._rotated = 0.0
         self._travelled = 0.0
@@ -432,6 +469,48 @@ class RobotBridge(_Bridge):
         self.terminated = False
         self.commands = 0
         self._rt_new: M.Message | None = None
+        self.last_fix: np.ndarray | None = None
+        self.track_err = TrackingErrors()
+        self._start_sensing()
+
+    def _start_sensing(self) -> None:
+        """The tracked pose the first frame carries: a fix of the pose at rest (the filter starts from it)."""
+        plant = self.plant
+        if self.tracker is not None and self.pose_filter is not None:
+            fix = None
+            while fix is None:  # the first frame the tracker delivers (the robot is at rest meanwhile)
+                fix = self.tracker.poll(plant.pose)
+            self.pose_filter.reset(fix)
+            self.last_fix = fix
+            self.tracked = self.pose_filter.pose()
+        else:
+            fix = plant.tracker.measure(plant.pose)
+            self.tracked = np.asarray(fix if fix is not None else self.obs, dtype=float)
+
+    def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None) -> tuple[float, ...]:
+        """Puts the robot back (the rig interface). ``options``: ``goal`` [x, y] (the trial's goal),
+        ``obstacles`` (False: the field without its obstacles, the goal agent's training), and the plant's
+        ``pose`` / ``random_start``; ``seed`` reseeds the plant and the tracker (a stream of its own)."""
+        opts = dict(options or {})
+        if "goal" in opts:
+            g = opts.pop("goal")
+            self.goal = (float(g[0]), float(g[1]))
+        with_obstacles = bool(opts.pop("obstacles", True))
+        fm = self.field_map
+        self.plant.field = fm if with_obstacles else FieldMap(bounds_m=fm.bounds_m, obstacles=(), goals=fm.goals,
+                                                              start_pose=fm.start_pose, goal_radius_m=fm.goal_radius_m)
+        o, _ = self.plant.reset(seed=seed, options=opts)
+        self.obs = o
+        self.command = None
+        self._rotated = self._travelled = 0.0
+        self.collision = False
+        self.terminated = False
+        if self.tracker is not None:
+            self.tracker.reset(seed=None if seed is None else [int(seed), 0x7A])
+        if self.sensors is not None:
+            self.sensors.reset(seed=None if seed is None else sensor_seed(seed))
+        self._start_sensing()
+        return tuple(float(v) for v in o)
 
     def hil_frame(self) -> M.HilRobotMsg:
         """The sensor frame for this tick, from the tracked pose."""
@@ -439,8 +518,10 @@ class RobotBridge(_Bridge):
         pose = (float(pose[0]), float(pose[1]), wrap_angle(float(pose[2])))
         ob = nearest_obstacle(pose, self.plant.field, self.plant.params.body_radius_m)
         flags = (_ROBOT_DONE if self.command is None else 0) | (_ROBOT_COLLISION if self.collision else 0)
+        # no obstacle (or one beyond the frame's range): as far as the frame can say
+        clearance = min(max(ob.clearance_m, 0.0), OBSTACLE_FAR_M)
         return M.HilRobotMsg.from_si(self.tick_no & 0xFFFF, pose[0], pose[1], pose[2], distance_to(pose, self.goal),
-                                     bearing_to(pose, self.goal), max(ob.clearance_m, 0.0), ob.bearing_rad, flags)
+                                     bearing_to(pose, self.goal), clearance, ob.bearing_rad, flags)
 
     def _speed(self, remaining: float, v_max: float, a_max: float) -> float:
         """Speed command for this tick: the fastest v from which the robot still stops within `remaining`,
@@ -484,12 +565,34 @@ class RobotBridge(_Bridge):
         self.collision = bool(info["collision"])
         if self.collision:
             self.command = None
-        if info["tracked"] is not None:
+        if self.tracker is not None and self.pose_filter is not None:
+            fix = self.tracker.poll(self.plant.pose)  # what the external tracker delivered during this tick
+            if fix is not None:
+                self.last_fix = fix
+            self.tracked = self.pose_filter.step(fix)
+            assert self.last_fix is not None
+            self.track_err.add(self.plant.pose, self.last_fix, self.tracked)
+        elif info["tracked"] is not None:
             self.tracked = np.asarray(info["tracked"], dtype=float)
         self.obs = obs
         self.terminated = terminated
         info["truncated"] = truncated
         return info
+
+    def tick(self, *, apply: bool = True) -> Tick:
+        """One lockstep tick (the rig interface): HIL_ROBOT of the tracked pose -> firmware -> ACT_ROBOT -> the
+        command executed for one tick (``apply=False``: the robot does not move). ``event`` is "collision" when
+        the robot touched an obstacle during the tick; ``terminated`` when it left the field."""
+        msg = self.hil_frame()
+        self._heartbeat_if_due()
+        act, exps = self.fw.step_hil(msg, M.ActRobotMsg)
+        self.tick_no += 1
+        self.ticks_run += 1
+        if not apply:
+            return Tick(act, exps, tuple(float(v) for v in self.obs), None, self.terminated)
+        self._apply(act)  # type: ignore[arg-type]
+        return Tick(act, exps, tuple(float(v) for v in self.obs), "collision" if self.collision else None,
+                    self.terminated)
 
     def step(self) -> StepResult:
         msg = self.hil_frame()

@@ -10,7 +10,17 @@ Cart spec (``kind = "cart"``)::
     sensors     = {...}    # noise_std, quant_step (4 values: x, xdot, theta, omega), latency_ticks;
                            # absent or all zero: the firmware sees the exact plant state
 
-Every random source (sensor noise) is seeded from the rig's ``seed``.
+Robot spec (``kind = "robot"``, chapter 4)::
+
+    plant   = {...}    # MobileRobotParams fields (hil_sim.plants.robot), e.g. max_speed_mps
+    map     = {...}    # the field: bounds_m/size_m, obstacles [[x, y, r], ...], goals, start_pose, goal_radius_m;
+                       # or generate = {seed = N, n_obstacles, ...} (hil_sim.maps); checked (A*) either way
+    tracker = {...}    # the external tracker (hil_sim.tracker): rate_hz, latency_s, position_std_m,
+                       # heading_std_rad, dropout_probability; absent: the plant's own noisy pose each tick
+    filter  = {...}    # the host's Kalman filter (mflc.tracking.PoseFilterParams); needs tracker
+    sensors = {...}    # optional latency/noise/quantisation on the pose sent (3 channels: x, y, heading)
+
+Every random source (sensor noise, the tracker) is seeded from the rig's ``seed``.
 """
 
 from __future__ import annotations
@@ -20,12 +30,17 @@ from typing import Any
 
 from mflc.link.client import FirmwareClient
 
-from .bridge import CartBridge
+from mflc.tracking import PoseFilter, PoseFilterParams
+
+from .bridge import CartBridge, RobotBridge
+from .maps import map_from_spec
 from .plants.cart_pendulum import CartPendulum, CartPendulumParams
 from .plants.constraints import Constraints, PlantConfigError
+from .plants.robot import MobileRobot, MobileRobotParams
 from .sensors import SensorModel
+from .tracker import ExternalTracker, TrackerParams
 
-__all__ = ["CART", "CartRigs", "sensor_model"]
+__all__ = ["CART", "ROBOT", "CartRigs", "RobotRigs", "sensor_model"]
 
 _SENSOR_KEYS = {"noise_std", "quant_step", "latency_ticks"}
 
@@ -69,3 +84,34 @@ class CartRigs:
 
 
 CART = CartRigs()
+
+
+class RobotRigs:
+    """Mobile robot rigs (HIL_ROBOT / ACT_ROBOT) for D3, with the external tracker and the host's filter."""
+
+    kind = "robot"
+
+    def plant(self, spec: Mapping[str, Any], *, seed: int) -> MobileRobot:
+        _check_keys(spec, {"plant", "map", "tracker", "filter", "sensors"}, "rig")
+        params = MobileRobotParams.from_dict(spec.get("plant", {}))
+        fmap = map_from_spec(spec.get("map", {}), params.body_radius_m)
+        return MobileRobot(params, fmap, seed=seed)
+
+    def open(self, fw: FirmwareClient, spec: Mapping[str, Any], *, seed: int) -> RobotBridge:
+        plant = self.plant(spec, seed=seed)
+        tr, flt = spec.get("tracker"), spec.get("filter")
+        tracker = pose_filter = None
+        if tr is not None:
+            tp = TrackerParams.from_dict(tr, "rig.tracker")
+            tracker = ExternalTracker(tp, plant.params.dt_s, seed=[int(seed), 0x7A])
+            fp = dict(flt or {})
+            fp.setdefault("latency_s", tp.latency_s)  # the filter compensates the tracker's known latency
+            pose_filter = PoseFilter(PoseFilterParams.from_dict(fp, "rig.filter"), plant.params.dt_s)
+        elif flt is not None:
+            raise PlantConfigError("rig.filter: needs rig.tracker (the filter smooths the external tracker's frames)")
+        goal = plant.field.goals[0]
+        return RobotBridge(plant, fw, goal, sensor_model(spec.get("sensors"), 3, seed), tracker=tracker,
+                           pose_filter=pose_filter)
+
+
+ROBOT = RobotRigs()

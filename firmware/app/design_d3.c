@@ -11,7 +11,7 @@
  * frame, forward = dist * cos(bearing), left = dist * sin(bearing), each on the same axis, s = i_fwd * n + i_left.
  * A decision is taken on the first running tick after EPISODE start and on every tick whose HIL_ROBOT
  * flags bit0 (previous command done) is set: d3_merge (eq. 4.7-4.9) builds Q_All = min(Q1, Q2) and
- * K per action; the configured policy is applied to the Q_All row (greedy = d3_merge's argmax, ties to the
+ * K per action over the agents d3_agents names (bit n: table n; one agent alone in the training phases); the configured policy is applied to the Q_All row (greedy = d3_merge's argmax, ties to the
  * lowest action) and the executed action's source K is reported. ACT_ROBOT carries the command every tick,
  * flags bit3 on the deciding tick; failsafe: zero command, bit0. EXPERIENCE: one record per decision for
  * the previous one with table_id = K (only the source agent is updated, eq. 4.9).
@@ -143,19 +143,31 @@ static void d3_tick(app_t *a, bool running)
         uint32_t st[2];
         d3_states(a, in, st);
         uint32_t na = a->n_actions[0];
-        const int16_t *rows[2] = {qtable_row(&a->store[0], st[0]), qtable_row(&a->store[1], st[1])};
+        /* the agents d3_agents merges (bit n: table n), in table order, so ties still go to the lower table */
+        uint32_t mask = P(D3_AGENTS);
+        const int16_t *rows[2] = {NULL, NULL};
+        uint8_t ids[2] = {0, 0};
+        uint32_t n_agents = 0;
+        bool ok = true;
+        for (unsigned t = 0; t < 2u; t++) {
+            if (mask & (1u << t)) {
+                rows[n_agents] = qtable_row(&a->store[t], st[t]);
+                ok = ok && rows[n_agents] != NULL;
+                ids[n_agents++] = (uint8_t)t;
+            }
+        }
         int16_t q_all[QTABLE_MAX_ACTIONS];
         uint8_t k_of[QTABLE_MAX_ACTIONS];
         uint32_t act = 0, src = 0;
-        if (rows[0] == NULL || rows[1] == NULL || d3_merge(rows, 2, na, &act, &src, q_all, k_of) < 0) {
+        if (!ok || n_agents == 0u || d3_merge(rows, n_agents, na, &act, &src, q_all, k_of) < 0) {
             act = 0;
-            src = 0;
+            src = ids[0];
         } else {
             uint32_t pick = act;
             if (policy_step(&a->policy, q_all, na, &pick) == MFLC_OK && pick < na) {
                 act = pick;
             }
-            src = k_of[act];
+            src = ids[k_of[act]];
         }
         d3_experience(a, in, st, (uint16_t)act, 0);
         q16_t rot = 0, tr = 0;

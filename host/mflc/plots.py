@@ -189,3 +189,92 @@ def lean_traces(traces: dict[float, Sequence[Sequence[float]]], run_dir: Path, t
         fig.savefig(run_dir / fname)
         out.append(run_dir / fname)
     return out
+
+
+# ---------------------------------------------------------------------- D3 robot (figs. 4.8-4.12)
+
+
+def _field(ax: Any, m: dict[str, Any], obstacles: bool = True) -> None:
+    from matplotlib.patches import Circle
+
+    x0, x1, y0, y1 = m["bounds_m"]
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    if obstacles:
+        for x, y, r in m["obstacles"]:
+            ax.add_patch(Circle((x, y), r, color="0.35"))
+    for i, (x, y) in enumerate(m["goals"]):
+        ax.plot(x, y, marker="*", ms=12, color="gold", mec="k")
+        ax.annotate(f"G{i + 1}", (x, y), textcoords="offset points", xytext=(5, 5), fontsize=8)
+    sx, sy = m["start_pose"][:2]
+    ax.plot(sx, sy, marker="s", color="k")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.2)
+
+
+def robot_paths(m: dict[str, Any], paths: Sequence[Sequence[Sequence[float]]], path: Path, title: str,
+                obstacles: bool = True) -> Path:
+    """Robot paths of training episodes on the field map (fig. 4.8 goal training, fig. 4.10 obstacle training)."""
+    fig, ax = _subplots(figsize=(5.6, 5.6), dpi=110)
+    _field(ax, m, obstacles)
+    n = len(paths)
+    for i, p in enumerate(paths):
+        if len(p):
+            a = np.asarray(p)
+            ax.plot(a[:, 0], a[:, 1], lw=0.8, color=(0.1, 0.3 + 0.6 * i / max(1, n), 0.9 - 0.6 * i / max(1, n)))
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def robot_tour(m: dict[str, Any], tour: Sequence[Sequence[float]], path: Path, title: str) -> Path:
+    """The evaluation's path through every goal, coloured by the agent the merger took each action from."""
+    fig, ax = _subplots(figsize=(5.6, 5.6), dpi=110)
+    _field(ax, m)
+    if len(tour):
+        a = np.asarray(tour)
+        for k, colour, name in ((0, "tab:blue", "goal agent (K = 1)"), (1, "tab:red", "obstacle agent (K = 2)")):
+            sel = a[:, 2] == k
+            ax.scatter(a[sel, 0], a[sel, 1], s=3, color=colour, label=name)
+        ax.legend(fontsize=8, loc="upper left")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def robot_rewards(trials: Sequence[dict[str, Any]], path: Path, title: str) -> Path:
+    """Accumulated reward per agent over the episodes of each phase (figs. 4.9, 4.11, 4.12b-c)."""
+    fig, axes = _subplots(1, 3, figsize=(11.0, 3.4), dpi=110)
+    for ax, ph, name in zip(axes, ("goal", "obstacle", "eval"), ("goal training", "obstacle training", "evaluation")):
+        trs = [t for t in trials if t["phase"] == ph]
+        if trs:
+            ax.plot(np.cumsum([t["reward_goal"] for t in trs]), label="goal agent")
+            ax.plot(np.cumsum([t["reward_obstacle"] for t in trs]), label="obstacle agent")
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("episode")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("accumulated reward")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def robot_q_change(trials: Sequence[dict[str, Any]], path: Path, title: str) -> Path:
+    """Sum of |dQ| per episode of each agent over the whole schedule (how much each knowledge still changes)."""
+    fig, ax = _subplots(figsize=(6.4, 3.4), dpi=110)
+    ax.semilogy([max(t["q_change_goal"], 1e-6) for t in trials], lw=0.8, label="goal agent Q1")
+    ax.semilogy([max(t["q_change_obstacle"], 1e-6) for t in trials], lw=0.8, label="obstacle agent Q2")
+    ax.set_xlabel("episode (goal training, obstacle training, evaluation)")
+    ax.set_ylabel("sum |dQ| per episode")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path

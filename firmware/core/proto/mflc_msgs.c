@@ -135,6 +135,7 @@ const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT] = {
     {121u, MFLC_PARAM_Q16, 1u, 66, 655360, 13107, "d3_tr_step"},
     {122u, MFLC_PARAM_Q16, 0u, 0, 655360, 19661, "d3_goal_radius"},
     {123u, MFLC_PARAM_U32, 1u, 1, 2, 1, "d3_state_dims"},
+    {124u, MFLC_PARAM_U32, 0u, 1, 3, 3, "d3_agents"},
 };
 
 const mflc_msg_info_t *mflc_msg_info(uint8_t id)

@@ -4,6 +4,7 @@
 |---|---|---|---|
 | ``D1`` | :class:`~mflc.designs.d1.D1` | ch. 2, substitute targets (swing-up) | cart |
 | ``D2_LEAN`` | :class:`~mflc.designs.d2_lean.D2Lean` | ch. 3.2, rapid position control by the lean angle | cart |
+| ``D3`` | :class:`~mflc.designs.d3.D3` | ch. 4, compound function: goal attainment and obstacle avoidance | robot |
 """
 
 from __future__ import annotations
@@ -46,8 +47,14 @@ def _d2_lean(doc: dict[str, Any], where: str, seed: int | None) -> Design:
     return D2Lean(parse_d2_lean(doc, where), seed)
 
 
+def _d3(doc: dict[str, Any], where: str, seed: int | None) -> Design:
+    from mflc.designs.d3 import D3, parse_d3
+
+    return D3(parse_d3(doc, where), seed)
+
+
 #: experiment.design -> builder of the adapter from a parsed experiment document
-DESIGNS = {"D1": _d1, "D2_LEAN": _d2_lean}
+DESIGNS = {"D1": _d1, "D2_LEAN": _d2_lean, "D3": _d3}
 
 
 def parse(doc: dict[str, Any], where: str = "<experiment>", *, seed: int | None = None) -> Design:
@@ -82,7 +89,7 @@ def set_key(doc: dict[str, Any], assignment: str, where: str = "<experiment>") -
     from mflc.learning.experiment import RIG_TABLES
 
     *head, last = key.split(".")
-    free = bool(head) and head[0] in RIG_TABLES  # the rig's tables may gain keys (the rig factory checks them)
+    free = bool(head) and head[0] in (*RIG_TABLES, "map", "tracker", "filter")  # the rig's tables may gain keys (the rig factory checks them)
     cur = doc
     for h in head:
         nxt = cur.get(h)

@@ -52,6 +52,8 @@ class TrialPlan:
     reset_options: Mapping[str, Any] | None = None
     #: set when the knowledge the firmware must use changed (a new target's fresh tables): the loop pushes them
     push_tables: bool = False
+    #: firmware parameters this trial needs (name -> value), set before it starts (D3: the agents merged)
+    params: Mapping[str, float] | None = None
 
 
 POLICIES = {"greedy": M.Policy.GREEDY, "roulette": M.Policy.ROULETTE, "epsilon": M.Policy.EPSILON_GREEDY}

@@ -254,7 +254,7 @@ def design_of(doc: dict[str, Any], where: str) -> str:
     """The ``experiment.design`` of a document."""
     ok, design = _get(doc, "experiment.design")
     if not ok or not isinstance(design, str):
-        raise ConfigError(f"{where}: experiment.design: missing (the design this experiment runs: D1, D2_LEAN)")
+        raise ConfigError(f"{where}: experiment.design: missing (the design this experiment runs: D1, D2_LEAN, D3)")
     return design
 
 

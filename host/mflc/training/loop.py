@@ -232,6 +232,8 @@ class Trainer:
         d = self.design
         if plan.push_tables:
             self.push_knowledge()
+        if plan.params:
+            self.fw.set_params(dict(plan.params))  # idempotent: a value the firmware has changes nothing
         if reset:
             self.rig.reset(seed=d.reset_seed(k), options=plan.reset_options)
         self.fw.set_mode(M.Mode.LOCKSTEP, POLICIES[plan.policy], epsilon=plan.epsilon, seed=trial_seed(d.seed, k),

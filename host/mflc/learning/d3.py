@@ -1,0 +1,252 @@
+"""D3 (seed chapter 4): the compound function's rules in float, and a reference that decides as the firmware does.
+
+Two learning agents share the action set A = rotation x travel (Table 4.2): the goal attainment agent
+Q1(dG, A) (table 0) and the obstacle avoidance agent Q2(dO, A) (table 1). Each is updated by eq. 4.1-4.4
+with the adaptive discount of eq. 4.5-4.6 (gamma_n = 1 - Q_n(S, A)), values kept in [0, 1]
+(:func:`mflc.learning.rules.learning_agent_update`). The merger (eq. 4.7-4.9) takes Q_All(A) = min_n Q_n(s_n, A)
+with K(A) the source agent; the firmware applies its policy to Q_All and only agent K of the executed action
+learns from it.
+
+Rewards (the seed's figs. 4.3-4.4 are lost; ASSUMPTIONS.md "D3 rewards"):
+
+* goal agent: ``(d_prev - d_now) / travel_max`` clipped to [-1, 1] (closer: positive, further: negative), 1 when
+  the goal is reached;
+* obstacle agent: the clearance after the action on a ramp, ``-1`` at contact to ``+1`` at ``safe_clearance_m``
+  and beyond (further from the obstacle: higher), ``-1`` on a collision. Far from every obstacle each action
+  earns 1, so Q2 tends to 1 there and the min-merge leaves the decision to the goal agent; near one the actions
+  that close in fall towards 0 and win the min.
+
+:func:`decide` is the firmware's decision (firmware/app/design_d3.c: recognition, d3_merge over the agents of
+``d3_agents``, the policy on the int16 Q_All row with the firmware's PCG32 draws, mflc.learning.policy);
+:class:`Reference` replays a run's records with it, decision for decision (tests/python/test_d3_parity.py).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mflc.learning import policy as P
+from mflc.learning.recognition import Axis, q16_raw
+from mflc.learning.rules import learning_agent_update, quantise
+
+__all__ = ["D3Config", "GOAL", "OBSTACLE", "decide", "goal_reward", "obstacle_reward", "recognise", "state_of",
+           "Reference"]
+
+GOAL, OBSTACLE = 0, 1
+FRAC_BITS = 12
+
+
+@dataclass(frozen=True)
+class D3Config:
+    """A validated D3 experiment (mflc.designs.d3.parse_d3)."""
+
+    name: str
+    seed: int
+    goal_axis: tuple[float, float, float]
+    obst_axis: tuple[float, float, float]
+    rot_axis: tuple[float, float, float]
+    travel_axis: tuple[float, float, float]
+    state_dims: int
+    alpha: float
+    initial_q_goal: float
+    initial_q_obstacle: float
+    reward_goal_reached: float
+    reward_collision: float
+    safe_clearance_m: float
+    goal_radius_m: float
+    policy: str
+    epsilon_goal: float
+    epsilon_obstacle: float
+    eval_policy: str
+    eval_epsilon: float
+    eval_learns: bool
+    goal_episodes: int
+    obstacle_episodes: int
+    eval_tours: int
+    max_decisions: int
+    obstacle_start: str
+    map: dict[str, Any] = field(default_factory=dict)
+    tracker: dict[str, Any] = field(default_factory=dict)
+    filter: dict[str, Any] = field(default_factory=dict)
+    plant_overrides: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def goal(self) -> Axis:
+        return Axis(*self.goal_axis)
+
+    @property
+    def obst(self) -> Axis:
+        return Axis(*self.obst_axis)
+
+    @property
+    def rot(self) -> Axis:
+        return Axis(*self.rot_axis)
+
+    @property
+    def travel(self) -> Axis:
+        return Axis(*self.travel_axis)
+
+    @property
+    def n_actions(self) -> int:
+        return self.rot.n * self.travel.n
+
+    def n_states(self, agent: int) -> int:
+        ax = self.goal if agent == GOAL else self.obst
+        return ax.n ** self.state_dims
+
+    def action(self, a: int) -> tuple[float, float]:
+        """(rotation rad, travel m) of action a (rotation major, as the firmware)."""
+        nt = self.travel.n
+        return self.rot.value(a // nt), self.travel.value(a % nt)
+
+
+# ---------------------------------------------------------------------- recognition
+
+
+def state_of(axis: Axis, dims: int, dist_m: float, bearing_rad: float) -> int:
+    """An agent's state of a distance and bearing (design_d3.c d3_states, in float): dims 1 the signed
+    distance (+ on the left); dims 2 the offset in the robot frame (forward, left), s = i_fwd * n + i_left."""
+    if dims == 1:
+        return axis.index(dist_m if bearing_rad >= 0 else -dist_m)
+    return axis.index(dist_m * math.cos(bearing_rad)) * axis.n + axis.index(dist_m * math.sin(bearing_rad))
+
+
+def recognise(cfg: D3Config, goal_dist_m: float, goal_bearing_rad: float, obst_dist_m: float,
+              obst_bearing_rad: float) -> tuple[int, int]:
+    """(goal state, obstacle state) of one HIL_ROBOT frame's SI values."""
+    return (state_of(cfg.goal, cfg.state_dims, goal_dist_m, goal_bearing_rad),
+            state_of(cfg.obst, cfg.state_dims, obst_dist_m, obst_bearing_rad))
+
+
+# ---------------------------------------------------------------------- decision (eq. 4.7-4.9)
+
+
+def decide(rows: Sequence[Sequence[int]], agents: int, policy: str, epsilon: float, rng: P.Pcg32 | None,
+           roulette_floor: int = 1) -> tuple[int, int]:
+    """(action, source agent K) as the firmware decides on int16 rows (row n: table n's row at its agent's
+    state): Q_All = min over the agents of mask ``agents`` (ties to the lower table), the policy on Q_All."""
+    ids = [n for n in range(len(rows)) if agents & (1 << n)]
+    na = len(rows[ids[0]])
+    q_all = []
+    k_of = []
+    for a in range(na):
+        k = ids[0]
+        q = int(rows[k][a])
+        for n in ids[1:]:
+            if int(rows[n][a]) < q:
+                q, k = int(rows[n][a]), n
+        q_all.append(q)
+        k_of.append(k)
+    if policy == "greedy" or rng is None:
+        act = P.greedy(q_all)
+    elif policy == "epsilon":
+        act, _ = P.epsilon_greedy(rng, q_all, epsilon)
+    else:
+        act = P.roulette(rng, q_all, roulette_floor)
+    return act, k_of[act]
+
+
+# ---------------------------------------------------------------------- rewards (figs. 4.3-4.4)
+
+
+def goal_reward(cfg: D3Config, d_prev_m: float, d_now_m: float, reached: bool) -> float:
+    """Goal attainment: closer is positive, further negative (per metre of the longest travel), reached = 1."""
+    if reached:
+        return cfg.reward_goal_reached
+    return float(np.clip((d_prev_m - d_now_m) / cfg.travel_axis[1], -1.0, 1.0))
+
+
+def obstacle_reward(cfg: D3Config, clearance_m: float, collided: bool) -> float:
+    """Obstacle avoidance: -1 at contact rising to +1 at ``safe_clearance_m``; a collision gives ``reward_collision``."""
+    if collided:
+        return cfg.reward_collision
+    return float(np.clip(2.0 * clearance_m / cfg.safe_clearance_m - 1.0, -1.0, 1.0))
+
+
+def agent_reward(cfg: D3Config, agent: int, *, d_prev_m: float, d_now_m: float, reached: bool,
+                 clearance_m: float, collided: bool) -> float:
+    """The reward of the source agent of an executed action."""
+    if agent == GOAL:
+        return goal_reward(cfg, d_prev_m, d_now_m, reached)
+    return obstacle_reward(cfg, clearance_m, collided)
+
+
+def record_update(cfg: D3Config, *, agent: int, goal_dist_prev_m: float, goal_dist_m: float, obst_dist_m: float,
+                  raw_collision: bool, success: bool, terminal: bool, ended_by: str | None, phase: str,
+                  next_state: int) -> tuple[float, int | None] | None:
+    """What one EXPERIENCE record teaches its source agent: ``(reward, next state or None if terminal)``, or None
+    when it teaches nothing (the record that follows a goal reached or the decision limit: an action that has
+    barely started). ``ended_by`` is why the host ended the trial ("goal", "collision", "decisions", None);
+    training ends an episode on a collision, the evaluation goes on after one."""
+    if terminal and ended_by in ("goal", "decisions"):
+        return None
+    collided = raw_collision or (terminal and ended_by == "collision")
+    reward = agent_reward(cfg, agent, d_prev_m=goal_dist_prev_m, d_now_m=goal_dist_m, reached=success,
+                          clearance_m=obst_dist_m, collided=collided)
+    end = success or terminal or (collided and phase != "eval")
+    return reward, None if end else next_state
+
+
+def update(cfg: D3Config, q: np.ndarray, s: int, a: int, reward: float, s_next: int | None) -> float:
+    """Eq. 4.1 / 4.3 with gamma_n = 1 - Q_n (eq. 4.5-4.6), clipped to [0, 1]."""
+    return learning_agent_update(q, s, a, reward, s_next, cfg.alpha)
+
+
+def initial_tables(cfg: D3Config) -> tuple[np.ndarray, np.ndarray]:
+    """The agents' knowledge before training."""
+    na = cfg.n_actions
+    return (np.full((cfg.n_states(GOAL), na), cfg.initial_q_goal),
+            np.full((cfg.n_states(OBSTACLE), na), cfg.initial_q_obstacle))
+
+
+# ---------------------------------------------------------------------- the reference
+
+
+@dataclass
+class Decision:
+    """One decision of a run: the agents' states, the action, its source agent."""
+
+    trial: int
+    states: tuple[int, int]
+    action: int
+    source: int
+
+
+class Reference:
+    """Float knowledge and the firmware's decisions, fed the records of a run one by one.
+
+    ``decide_at(states)`` is the decision the firmware must take on its int16 tables (the float ones quantised)
+    with the trial's generator; ``learn(...)`` applies the host's update of a record. A run through the
+    firmware and this reference fed the same states agree decision for decision when the C merge, policy and
+    the host's update are what this module says.
+    """
+
+    def __init__(self, cfg: D3Config, q_goal: np.ndarray | None = None, q_obst: np.ndarray | None = None) -> None:
+        self.cfg = cfg
+        g, o = initial_tables(cfg)
+        self.q = [g if q_goal is None else q_goal.copy(), o if q_obst is None else q_obst.copy()]
+        self.rng: P.Pcg32 | None = None
+        self.policy = "greedy"
+        self.epsilon = 0.0
+        self.agents = 3
+
+    def start(self, trial_seed: int, policy: str, epsilon: float, agents: int) -> None:
+        self.rng = P.mode_rng(trial_seed)
+        self.policy, self.epsilon, self.agents = policy, epsilon, agents
+
+    def decide_at(self, states: tuple[int, int]) -> tuple[int, int]:
+        rows = [quantise(self.q[n][states[n]], FRAC_BITS).tolist() for n in (GOAL, OBSTACLE)]
+        return decide(rows, self.agents, self.policy, self.epsilon, self.rng)
+
+    def learn(self, agent: int, s: int, a: int, reward: float, s_next: int | None) -> float:
+        return update(self.cfg, self.q[agent], s, a, reward, s_next)
+
+
+def q16_of(v_si: float) -> int:
+    """Q16.16 raw of an SI value (the firmware's parameter values)."""
+    return q16_raw(v_si)
