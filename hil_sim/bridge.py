@@ -487,6 +487,15 @@ class RobotBridge(_Bridge):
             fix = plant.tracker.measure(plant.pose)
             self.tracked = np.asarray(fix if fix is not None else self.obs, dtype=float)
 
+    def tracking_summary(self) -> dict[str, Any]:
+        """What the sensing path did: the raw tracker's and the filter's RMS position errors against the true
+        pose over every tick sent, and the tracker's frames (taken, dropped)."""
+        out: dict[str, Any] = dict(self.track_err.rms())
+        if self.tracker is not None:
+            out.update(frames=self.tracker.frames, dropped=self.tracker.dropped,
+                       rate_hz=self.tracker.params.rate_hz, latency_s=self.tracker.params.latency_s)
+        return out
+
     def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None) -> tuple[float, ...]:
         """Puts the robot back (the rig interface). ``options``: ``goal`` [x, y] (the trial's goal),
         ``obstacles`` (False: the field without its obstacles, the goal agent's training), and the plant's

@@ -11,7 +11,8 @@
  * frame, forward = dist * cos(bearing), left = dist * sin(bearing), each on the same axis, s = i_fwd * n + i_left.
  * A decision is taken on the first running tick after EPISODE start and on every tick whose HIL_ROBOT
  * flags bit0 (previous command done) is set: d3_merge (eq. 4.7-4.9) builds Q_All = min(Q1, Q2) and
- * K per action over the agents d3_agents names (bit n: table n; one agent alone in the training phases); the configured policy is applied to the Q_All row (greedy = d3_merge's argmax, ties to the
+ * K per action over the agents d3_agents names (bit n: table n; one agent alone in the training phases);
+ * the configured policy is applied to the Q_All row (greedy = d3_merge's argmax, ties to the
  * lowest action) and the executed action's source K is reported. ACT_ROBOT carries the command every tick,
  * flags bit3 on the deciding tick; failsafe: zero command, bit0. EXPERIENCE: one record per decision for
  * the previous one with table_id = K (only the source agent is updated, eq. 4.9).

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from mflc.designs import EXPERIMENTS, find_experiment
-from mflc.errors import MflcError
+from mflc.errors import ConfigError, MflcError
 
 ROOT = Path(__file__).resolve().parents[2]
 RUNS = Path(os.environ.get("MFLC_RUNS", "runs"))
@@ -193,6 +193,8 @@ def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: in
         wall = time.perf_counter() - t0
         summary = design.summarise(prog, wall, firmware)
         summary["link"] = fw.stats.as_dict()  # what the line did (protocol v2: retries, gaps, bad frames...)
+        if hasattr(tr.rig, "tracking_summary"):
+            summary["tracking"] = tr.rig.tracking_summary()  # an external tracker and the host's filter
         if hasattr(fw.t, "counts"):
             summary["faults"] = dict(fw.t.counts)  # what a fault injector (faults:...) did
         write_run(design, fw, prog, summary, run_dir)
@@ -232,6 +234,10 @@ def cmd_eval(a: argparse.Namespace) -> int:
     with np.load(a.knowledge) as z:
         design.load_knowledge({k: z[k] for k in z.files})
     design = design.for_evaluation(a.trials)
+    if a.map_seed is not None:
+        if not hasattr(design, "use_map"):
+            raise ConfigError(f"{design.name}: --map-seed needs a design on a map (D3)")
+        design.use_map({"generate": {"seed": a.map_seed}})
     fw, old_affinity = _open_link(a.firmware, "none" if a.realtime else "auto")
     try:
         tr = Trainer(design, fw)
@@ -239,6 +245,8 @@ def cmd_eval(a: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         prog = tr.run_realtime(a.realtime) if a.realtime else tr.run()
         s = design.summarise(prog, time.perf_counter() - t0, a.firmware)
+        if hasattr(tr.rig, "tracking_summary"):
+            s["tracking"] = tr.rig.tracking_summary()
         if a.out:
             out = Path(a.out)
             out.mkdir(parents=True, exist_ok=True)
@@ -357,12 +365,14 @@ def main(argv: list[str] | None = None) -> int:
     e = sub.add_parser("eval", help="evaluate a saved knowledge greedily")
     e.add_argument("experiment")
     e.add_argument("--knowledge", required=True)
-    e.add_argument("--trials", type=int, default=100, help="greedy trials (per target where the design has targets)")
+    e.add_argument("--trials", type=int, default=100, help="greedy trials (per target where the design has targets; D3: tours of the goals, the last without learning)")
     e.add_argument("--realtime", type=float, metavar="SECONDS",
                    help="run each trial in real time for SECONDS: the firmware free-runs at 100 Hz on its own clock")
     e.add_argument("--out", help="also write results.json and trials.json into this directory")
     e.add_argument("--firmware", default="native")
     e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key of the experiment")
+    e.add_argument("--map-seed", type=int, metavar="N",
+                   help="D3: evaluate on the map generated from seed N (hil_sim.maps) instead of the file's map")
     e.set_defaults(func=cmd_eval)
 
     i = sub.add_parser("info", help="handshake with a firmware and print what it is")
