@@ -498,17 +498,25 @@ class RobotBridge(_Bridge):
 
     def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None) -> tuple[float, ...]:
         """Puts the robot back (the rig interface). ``options``: ``goal`` [x, y] (the trial's goal),
-        ``obstacles`` (False: the field without its obstacles, the goal agent's training), and the plant's
-        ``pose`` / ``random_start``; ``seed`` reseeds the plant and the tracker (a stream of its own)."""
+        ``obstacles`` (False: the field without its obstacles, the goal agent's training), the plant's
+        ``pose`` / ``random_start``, ``near_obstacle_m`` (with random_start: a start within that clearance of an
+        obstacle); ``seed`` reseeds the plant and the tracker (a stream of its own)."""
         opts = dict(options or {})
         if "goal" in opts:
             g = opts.pop("goal")
             self.goal = (float(g[0]), float(g[1]))
         with_obstacles = bool(opts.pop("obstacles", True))
+        near = opts.pop("near_obstacle_m", None)
         fm = self.field_map
         self.plant.field = fm if with_obstacles else FieldMap(bounds_m=fm.bounds_m, obstacles=(), goals=fm.goals,
                                                               start_pose=fm.start_pose, goal_radius_m=fm.goal_radius_m)
         o, _ = self.plant.reset(seed=seed, options=opts)
+        if near is not None and opts.get("random_start") and self.plant.field.obstacles:
+            # a seeded random free pose within ``near`` (clearance, m) of an obstacle: draw again until one is
+            for _ in range(10000):
+                if self.plant.nearest_obstacle().clearance_m <= float(near):
+                    break
+                o, _ = self.plant.reset(options=opts)
         self.obs = o
         self.command = None
         self._rotated = self._travelled = 0.0

@@ -65,6 +65,7 @@ _SCHEMA: X.Schema = [
     ("rewards.goal_reached", "reward_goal_reached", "num", lambda v: -1 <= v <= 1, "must be in [-1, 1]"),
     ("rewards.collision", "reward_collision", "num", lambda v: -1 <= v <= 1, "must be in [-1, 1]"),
     ("rewards.safe_clearance_m", "safe_clearance_m", "num", _pos, "must be > 0"),
+    ("rewards.contact_clearance_m", "contact_clearance_m", "num", lambda v: v >= 0, "must be >= 0"),
     ("success.goal_radius_m", "goal_radius_m", "num", _pos, "must be > 0"),
     ("decision.policy", "policy", "str:epsilon|roulette|greedy", None, ""),
     ("decision.epsilon_goal", "epsilon_goal", "num", _unit, "must be in [0, 1]"),
@@ -76,7 +77,7 @@ _SCHEMA: X.Schema = [
     ("schedule.obstacle_episodes", "obstacle_episodes", "int", lambda v: v >= 0, "must be >= 0"),
     ("schedule.eval_tours", "eval_tours", "int", lambda v: v >= 1, "must be >= 1"),
     ("schedule.max_decisions", "max_decisions", "int", lambda v: v >= 1, "must be >= 1"),
-    ("schedule.obstacle_start", "obstacle_start", "str:random|map", None, ""),
+    ("schedule.obstacle_start", "obstacle_start", "str:near|random|map", None, ""),
 ]
 RIG_KEYS = ("plant", "map", "tracker", "filter", "sensors")
 
@@ -91,6 +92,8 @@ def parse_d3(doc: dict[str, Any], where: str = "<experiment>") -> L.D3Config:
     v["filter"] = dict(doc.get("filter", {}))
     v["plant_overrides"] = dict(doc.get("plant", {}))
     cfg = L.D3Config(**v)
+    if not cfg.contact_clearance_m < cfg.safe_clearance_m:
+        raise ConfigError(f"{where}: rewards.contact_clearance_m: must be below rewards.safe_clearance_m")
     if cfg.n_actions > 64:
         raise ConfigError(f"{where}: recognition: {cfg.n_actions} actions exceed the firmware's 64")
     if cfg.travel_axis[0] < 0:
@@ -213,8 +216,10 @@ class D3(Design):
             return TrialPlan(cfg.policy, cfg.epsilon_goal, target=goal, learn=True, reset_options=opts,
                              params={"d3_agents": AGENTS[ph]})
         if ph == "obstacle":
-            if cfg.obstacle_start == "random":
+            if cfg.obstacle_start in ("random", "near"):
                 opts["random_start"] = True
+            if cfg.obstacle_start == "near":  # within the obstacle agent's range of an obstacle
+                opts["near_obstacle_m"] = max(abs(cfg.obst_axis[0]), abs(cfg.obst_axis[1]))
             return TrialPlan(cfg.policy, cfg.epsilon_obstacle, target=goal, learn=True, reset_options=opts,
                              params={"d3_agents": AGENTS[ph]})
         tour, g = divmod(j, n_goals)

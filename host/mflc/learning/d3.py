@@ -11,7 +11,7 @@ Rewards (the seed's figs. 4.3-4.4 are lost; ASSUMPTIONS.md "D3 rewards"):
 
 * goal agent: ``(d_prev - d_now) / travel_max`` clipped to [-1, 1] (closer: positive, further: negative), 1 when
   the goal is reached;
-* obstacle agent: the clearance after the action on a ramp, ``-1`` at contact to ``+1`` at ``safe_clearance_m``
+* obstacle agent: the clearance after the action on a ramp, ``-1`` at ``contact_clearance_m`` to ``+1`` at ``safe_clearance_m``
   and beyond (further from the obstacle: higher), ``-1`` on a collision. Far from every obstacle each action
   earns 1, so Q2 tends to 1 there and the min-merge leaves the decision to the goal agent; near one the actions
   that close in fall towards 0 and win the min.
@@ -58,6 +58,7 @@ class D3Config:
     reward_goal_reached: float
     reward_collision: float
     safe_clearance_m: float
+    contact_clearance_m: float
     goal_radius_m: float
     policy: str
     epsilon_goal: float
@@ -162,10 +163,12 @@ def goal_reward(cfg: D3Config, d_prev_m: float, d_now_m: float, reached: bool) -
 
 
 def obstacle_reward(cfg: D3Config, clearance_m: float, collided: bool) -> float:
-    """Obstacle avoidance: -1 at contact rising to +1 at ``safe_clearance_m``; a collision gives ``reward_collision``."""
+    """Obstacle avoidance: -1 at ``contact_clearance_m`` (and closer) rising to +1 at ``safe_clearance_m``; a
+    collision gives ``reward_collision``."""
     if collided:
         return cfg.reward_collision
-    return float(np.clip(2.0 * clearance_m / cfg.safe_clearance_m - 1.0, -1.0, 1.0))
+    c0, c1 = cfg.contact_clearance_m, cfg.safe_clearance_m
+    return float(np.clip(2.0 * (clearance_m - c0) / (c1 - c0) - 1.0, -1.0, 1.0))
 
 
 def agent_reward(cfg: D3Config, agent: int, *, d_prev_m: float, d_now_m: float, reached: bool,
