@@ -433,7 +433,10 @@ class RobotBridge(_Bridge):
 
     The firmware decides (rotation, travel) actions; an ACT_ROBOT with flags bit3 starts one, which the
     bridge executes over the following ticks (turn on the spot, then drive straight, within the robot's
-    speed and acceleration limits, through :meth:`MobileRobot.step_tick`). HIL_ROBOT carries the tracked
+    speed and acceleration limits, through :meth:`MobileRobot.step_tick`). With ``tracker`` and ``pose_filter``
+    (the ``robot`` rig, chapter 4) the pose sent is the host's Kalman estimate (:mod:`mflc.tracking`) of the
+    external tracker's frames (:mod:`hil_sim.tracker`: its own rate, latency, noise, lost frames), and
+    :attr:`track_err` keeps the raw and filtered RMS errors. Without them HIL_ROBOT carries the tracked
     pose (the plant's noisy :class:`~hil_sim.plants.robot.KinectTracker`; a dropout repeats the last
     fix, and ``sensors`` may add latency/quantisation on [x, y, heading]), the goal's distance and bearing
     and the nearest obstacle's clearance and bearing, computed from the *tracked* pose as the real rig
