@@ -13,6 +13,9 @@ export MFLC_REQUIRE_BUILDS=1
 echo "== build"
 bash tools/build.sh
 
+echo "== lint (ruff check on host/ and hil_sim/)"
+.venv/bin/ruff check
+
 echo "== generated files"
 $py tools/protogen.py --check
 $py tools/gen_vectors.py --check
@@ -21,7 +24,7 @@ echo "== C unit tests (ASan + UBSan)"
 ctest --test-dir build/native --output-on-failure
 
 echo "== no floating point in the core and the image"
-bash tools/check_nofloat.sh
+bash tools/check_nofloat.sh firmware/core/*.c firmware/core/proto/can.c firmware/core/proto/slcan.c
 
 echo "== fuzz (libFuzzer, bounded): the codec, then the application layer"
 secs=${MFLC_FUZZ_SECONDS:-60}

@@ -92,10 +92,106 @@ int16_t app_to_raw16(q16_t v, int32_t mul)
     return q16_sat16(q16_sat32(q));
 }
 
+/* TEXT.code: the app's event codes are the schema's (enum event; the port's RESET and CLOCK follow them). */
+_Static_assert((int)APP_EVT_BOOT == (int)MFLC_EVENT_BOOT && (int)APP_EVT_TABLE_SWAPPED == (int)MFLC_EVENT_TABLE_SWAPPED &&
+                   (int)APP_EVT_D1_INIT_TIMEOUT == (int)MFLC_EVENT_D1_INIT_TIMEOUT &&
+                   (int)APP_EVT_UPDATE_LOST == (int)MFLC_EVENT_UPDATE_LOST,
+               "enum app_event differs from the schema's enum event");
+
 /* ------------------------------------------------------------------------------------------ sending */
+
+/* MFLC_APP_CAN=0 builds an image whose link is serial only (the STM32 serial image, CMakeLists.txt): the CAN
+ * paths below are then constant false and the CAN layer is not linked (2.5 KB of flash). */
+#ifndef MFLC_APP_CAN
+#define MFLC_APP_CAN 1
+#endif
+#define CAN_ON(a) (MFLC_APP_CAN && (a)->can.on)
+
+/* The transfer in a->can.tx as CAN frames. */
+static void can_send_tx(app_t *a)
+{
+    mflc_can_frame_t f;
+    port_can_frame_t pf;
+    while (mflc_can_tx_next(&a->can.tx, &f)) {
+        pf.id = f.id;
+        pf.len = f.len;
+        pf.flags = 0;
+        memcpy(pf.data, f.data, sizeof pf.data);
+        (void)port_can_send(&pf); /* a frame the bus could not take is lost like a frame on a noisy line */
+    }
+}
+
+static uint8_t can_next_tid(app_t *a)
+{
+    a->can.tid = (uint8_t)((a->can.tid + 1u) & MFLC_CAN_TAIL_TID);
+    return a->can.tid;
+}
+
+/* Deferred messages (a free-running tick's records and events, sent after its actuator frame). Serial: their
+ * frames back to back. CAN: each as [id][payload length, 2 bytes LE][payload], sent as one transfer each. */
+static void flush_later(app_t *a)
+{
+    if (a->later_len == 0u) {
+        return;
+    }
+    if (!CAN_ON(a)) {
+        port_link_write(a->later, a->later_len);
+    } else {
+        for (uint16_t i = 0; (uint16_t)(i + 3u) <= a->later_len;) {
+            uint8_t id = a->later[i];
+            uint16_t len = (uint16_t)(a->later[i + 1u] | (a->later[i + 2u] << 8));
+            if (mflc_can_tx_begin_payload(&a->can.tx, id, &a->later[i + 3u], len, a->can.node, can_next_tid(a)) > 0) {
+                can_send_tx(a);
+            }
+            i = (uint16_t)(i + 3u + len);
+        }
+    }
+    a->later_len = 0;
+}
+
+/* a->out into `later` (CAN layout above); false if it does not fit. */
+static bool can_defer(app_t *a)
+{
+    size_t room = sizeof a->later - a->later_len;
+    if (room <= 3u) {
+        return false;
+    }
+    uint8_t *p = a->later + a->later_len;
+    int n = mflc_encode_payload(&a->out, p + 3, room - 3u);
+    if (n < 0) {
+        return false;
+    }
+    p[0] = a->out.id;
+    p[1] = (uint8_t)n;
+    p[2] = (uint8_t)((unsigned)n >> 8);
+    a->later_len = (uint16_t)(a->later_len + 3u + (unsigned)n);
+    return true;
+}
 
 void app_send(app_t *a)
 {
+    if (CAN_ON(a)) {
+        if (a->deferring) {
+            if (can_defer(a)) {
+                return;
+            }
+            flush_later(a);
+        }
+        if (mflc_can_tx_begin(&a->can.tx, &a->out, a->can.node, can_next_tid(a)) > 0) {
+            can_send_tx(a);
+        }
+        return;
+    }
+    if (a->deferring) {
+        /* a free-running tick: records and events go out after the actuator frame (which the plant waits
+         * for); if they do not fit, they go now, in their order */
+        int n = mflc_frame_encode(&a->out, a->later + a->later_len, sizeof a->later - a->later_len);
+        if (n > 0) {
+            a->later_len = (uint16_t)(a->later_len + n);
+            return;
+        }
+        flush_later(a);
+    }
     int n = mflc_frame_encode(&a->out, a->tx, sizeof a->tx);
     if (n > 0) {
         port_link_write(a->tx, (size_t)n);
@@ -105,9 +201,28 @@ void app_send(app_t *a)
 /* a->out in v1 framing (a frozen message for a peer of protocol v1). */
 static void send_v1(app_t *a)
 {
+    if (CAN_ON(a)) {
+        app_send(a); /* the CAN mapping is the same in both versions */
+        return;
+    }
     int n = mflc_frame_encode_v1(&a->out, a->tx, sizeof a->tx);
     if (n > 0) {
         port_link_write(a->tx, (size_t)n);
+    }
+}
+
+/* The kept actuator frame of the last lockstep tick, sent (again). */
+static void send_kept_act(app_t *a)
+{
+    app_link_t *l = &a->link;
+    if (l->act_len == 0u) {
+        return;
+    }
+    if (!CAN_ON(a)) {
+        port_link_write(l->act_frame, l->act_len);
+    } else if (mflc_can_tx_begin_payload(&a->can.tx, a->can.act_id, l->act_frame, l->act_len, a->can.node,
+                                         can_next_tid(a)) > 0) {
+        can_send_tx(a);
     }
 }
 
@@ -121,19 +236,32 @@ void app_send_act(app_t *a)
     case MFLC_MSG_ACT_ROBOT: a->out.u.act_robot.exp_seq = exp; break;
     default: break;
     }
-    /* encoded into the kept buffer and sent from there: a repeated sensor frame is answered without a copy */
-    int n = mflc_frame_encode(&a->out, a->link.act_frame, sizeof a->link.act_frame);
-    a->link.act_len = n > 0 ? (uint8_t)n : 0u;
-    if (n > 0) {
-        port_link_write(a->link.act_frame, (size_t)n);
+    if (CAN_ON(a)) {
+        /* on CAN the payload is kept (a repeat is a new transfer of the same payload) */
+        int p = mflc_encode_payload(&a->out, a->link.act_frame, sizeof a->link.act_frame);
+        a->link.act_len = p > 0 ? (uint8_t)p : 0u;
+        a->can.act_id = a->out.id;
+        send_kept_act(a);
+    } else {
+        /* encoded into the kept buffer and sent from there: a repeated sensor frame is answered without a copy */
+        int n = mflc_frame_encode(&a->out, a->link.act_frame, sizeof a->link.act_frame);
+        a->link.act_len = n > 0 ? (uint8_t)n : 0u;
+        if (n > 0) {
+            port_link_write(a->link.act_frame, (size_t)n);
+        }
+    }
+    if (a->deferring) {
+        /* free-running: what the tick sent before its actuator frame follows it now (exp_seq above already
+         * counts those EXPERIENCE records) */
+        a->deferring = false;
+        flush_later(a);
     }
 }
 
 /* ERROR (frozen): refusals outside a session, and frames that did not decode (msg_id 0). */
 static void send_error(app_t *a, uint8_t msg_id, int code, uint32_t detail)
 {
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_ERROR;
+    (void)APP_OUT(a, MFLC_MSG_ERROR, error);
     a->out.u.error.msg_id = msg_id;
     a->out.u.error.code = (uint8_t)(code < 0 ? -code : code);
     a->out.u.error.detail = detail;
@@ -152,8 +280,7 @@ static void send_ack(app_t *a, uint16_t seq, uint8_t msg_id, int code, uint32_t 
         r->code = c;
         r->detail = detail;
     }
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_ACK;
+    (void)APP_OUT(a, MFLC_MSG_ACK, ack);
     a->out.u.ack.seq = seq;
     a->out.u.ack.msg_id = msg_id;
     a->out.u.ack.code = c;
@@ -163,8 +290,7 @@ static void send_ack(app_t *a, uint16_t seq, uint8_t msg_id, int code, uint32_t 
 
 void app_send_text(app_t *a, uint8_t severity, uint16_t code, const char *text)
 {
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_TEXT;
+    (void)APP_OUT(a, MFLC_MSG_TEXT, text);
     a->out.u.text.severity = severity;
     a->out.u.text.code = code;
     size_t n = bounded_strlen(text, sizeof a->out.u.text.text);
@@ -173,10 +299,21 @@ void app_send_text(app_t *a, uint8_t severity, uint16_t code, const char *text)
     app_send(a);
 }
 
+/* The port's start-up reports (why it last reset, clock warnings) as TEXT events: after boot and after every
+ * HELLO, so a host that connects later still learns why the board last restarted. */
+static void send_boot_reports(app_t *a)
+{
+    char text[sizeof a->out.u.text.text + 1u];
+    uint8_t severity;
+    uint16_t code;
+    for (unsigned i = 0; port_boot_report(i, &severity, &code, text, sizeof text); i++) {
+        app_send_text(a, severity, code, text);
+    }
+}
+
 static void send_heartbeat(app_t *a, uint16_t seq)
 {
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_HEARTBEAT;
+    (void)APP_OUT(a, MFLC_MSG_HEARTBEAT, heartbeat);
     a->out.u.heartbeat.seq = seq;
     a->out.u.heartbeat.tick = a->tick;
     a->out.u.heartbeat.mode = failsafe_active(&a->fs) ? (uint8_t)MFLC_MODE_SAFE : a->mode;
@@ -215,14 +352,30 @@ pd_config_t app_pd_cfg(q16_t kp, q16_t kd, q16_t lim)
     return c;
 }
 
+/* The designs built into this image (CMake MFLC_DESIGNS; all four unless the build says otherwise). */
+#if !defined(MFLC_WITH_D1) && !defined(MFLC_WITH_D2_LEAN) && !defined(MFLC_WITH_D2_DRONE) && !defined(MFLC_WITH_D3)
+#define MFLC_WITH_D1 1
+#define MFLC_WITH_D2_LEAN 1
+#define MFLC_WITH_D2_DRONE 1
+#define MFLC_WITH_D3 1
+#endif
+
 const app_design_t *design_for(uint32_t design)
 {
     switch (design) {
+#ifdef MFLC_WITH_D1
     case MFLC_DESIGN_D1_SWINGUP: return &app_design_d1;
+#endif
+#ifdef MFLC_WITH_D2_LEAN
     case MFLC_DESIGN_D2_LEAN: return &app_design_d2_lean;
+#endif
+#ifdef MFLC_WITH_D2_DRONE
     case MFLC_DESIGN_D2_DRONE: return &app_design_d2_drone;
+#endif
+#ifdef MFLC_WITH_D3
     case MFLC_DESIGN_D3_ROBOT: return &app_design_d3;
-    default: return NULL;
+#endif
+    default: return NULL; /* unknown, or not built into this image: PARAM_SET design is refused */
     }
 }
 
@@ -273,9 +426,7 @@ void app_send_experience(app_t *a, uint8_t table, uint32_t state, uint16_t actio
     if (P(a, MFLC_PARAM_EXPERIENCE) == 0) {
         return;
     }
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_EXPERIENCE;
-    mflc_experience_t *e = &a->out.u.experience;
+    mflc_experience_t *e = APP_OUT(a, MFLC_MSG_EXPERIENCE, experience);
     e->seq = a->link.exp_seq;
     e->tick = a->tick;
     e->table_id = table;
@@ -300,8 +451,7 @@ void app_send_experience(app_t *a, uint8_t table, uint32_t state, uint16_t actio
 
 void app_send_act_cart(app_t *a, uint16_t tick, q16_t volts, uint8_t section, uint8_t flags)
 {
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_ACT_CART;
+    (void)APP_OUT(a, MFLC_MSG_ACT_CART, act_cart);
     a->out.u.act_cart.tick = tick;
     a->out.u.act_cart.volts = app_to_raw16(volts, 100);
     a->out.u.act_cart.section = section;
@@ -455,9 +605,7 @@ static void after_tick(app_t *a)
     if (tt != 0u && a->tick % tt == 0u) {
         qtable_identity_t id;
         qtable_identity(&a->store[0], &id);
-        memset(&a->out, 0, sizeof a->out);
-        a->out.id = MFLC_MSG_TELEMETRY;
-        mflc_telemetry_t *t = &a->out.u.telemetry;
+        mflc_telemetry_t *t = APP_OUT(a, MFLC_MSG_TELEMETRY, telemetry);
         t->tick = a->tick;
         t->episode = a->episode;
         t->mode = failsafe_active(&a->fs) ? (uint8_t)MFLC_MODE_SAFE : a->mode;
@@ -466,8 +614,13 @@ static void after_tick(app_t *a)
         t->table_crc32 = id.crc32;
         t->overruns = (uint16_t)failsafe_overruns(&a->fs);
         t->failsafes = (uint16_t)a->failsafes;
-        t->rx_errors = (uint16_t)a->rx.errors;
+        t->rx_errors = (uint16_t)(CAN_ON(a) ? a->can.rx.errors : a->rx.errors);
         t->decisions = a->decisions;
+        uint32_t overruns, framing;
+        port_link_errors(&overruns, &framing);
+        t->link_overruns = (uint16_t)(overruns > 0xFFFFu ? 0xFFFFu : overruns);
+        t->link_framing = (uint16_t)(framing > 0xFFFFu ? 0xFFFFu : framing);
+        t->reset_cause = port_reset_cause();
         app_send(a);
     }
 }
@@ -509,12 +662,20 @@ static void run_tick(app_t *a)
     }
     bool running = a->configured && (a->mode == MFLC_MODE_LOCKSTEP || a->mode == MFLC_MODE_FREE_RUN);
     if (a->design != NULL) {
+        /* free-running (real time): the actuator frame leaves first, the tick's records and events after it.
+         * Lockstep keeps them before it: there the actuator frame tells the host that the tick's records are
+         * all in (PROTOCOL.md), and the plant waits anyway. */
+        a->deferring = a->mode == MFLC_MODE_FREE_RUN;
+        a->later_len = 0;
         a->design->tick(a, running);
+        a->deferring = false;
+        flush_later(a);
     }
     after_tick(a);
 }
 
-void app_timer_tick(app_t *a)
+/* noinline: with LTO it would vanish into the main loop, and bench/insn_per_tick.py subtracts it by symbol */
+__attribute__((noinline)) void app_timer_tick(app_t *a)
 {
     if (a->mode == MFLC_MODE_LOCKSTEP) {
         /* lockstep: only sensor frames tick, so a silent host would never be noticed by the tick count; the
@@ -555,9 +716,7 @@ static void send_table_status(app_t *a, uint8_t table, uint16_t seq)
     qtable_identity_t id;
     qtable_identity(st, &id);
     uint32_t content = qtable_content_crc(st);
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_TABLE_STATUS;
-    mflc_table_status_t *t = &a->out.u.table_status;
+    mflc_table_status_t *t = APP_OUT(a, MFLC_MSG_TABLE_STATUS, table_status);
     t->table_id = table;
     t->seq = seq;
     t->active_version = id.version;
@@ -699,8 +858,7 @@ static void on_table_read(app_t *a, const mflc_table_read_t *r)
         send_ack(a, r->seq, MFLC_MSG_TABLE_READ, MFLC_ERROR_RANGE, size);
         return;
     }
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_TABLE_CHUNK;
+    (void)APP_OUT(a, MFLC_MSG_TABLE_CHUNK, table_chunk);
     a->out.u.table_chunk.table_id = r->table_id;
     a->out.u.table_chunk.offset = r->offset;
     a->out.u.table_chunk.seq = r->seq;
@@ -719,8 +877,7 @@ static void on_exp_request(app_t *a, uint16_t from, uint16_t seq)
         return;
     }
     for (uint16_t k = 0; k < n; k++) {
-        memset(&a->out, 0, sizeof a->out);
-        a->out.id = MFLC_MSG_EXPERIENCE;
+        (void)APP_OUT(a, MFLC_MSG_EXPERIENCE, experience);
         a->out.u.experience = l->exp_ring[(uint16_t)(from + k) % APP_EXP_RING];
         app_send(a);
     }
@@ -731,8 +888,7 @@ static void on_exp_request(app_t *a, uint16_t from, uint16_t seq)
 
 static void send_param(app_t *a, int i, uint16_t seq)
 {
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_PARAM_VALUE;
+    (void)APP_OUT(a, MFLC_MSG_PARAM_VALUE, param_value);
     a->out.u.param_value.seq = seq;
     a->out.u.param_value.param_id = mflc_params[i].id;
     a->out.u.param_value.type = mflc_params[i].type;
@@ -833,8 +989,7 @@ static void on_hello(app_t *a, bool v1_framing)
     bool match = !v1_framing && h->protocol_version == MFLC_PROTOCOL_VERSION && h->schema_hash == MFLC_SCHEMA_HASH;
     uint32_t nonce = h->nonce;
     if (!match) {
-        memset(&a->out, 0, sizeof a->out);
-        a->out.id = MFLC_MSG_ERROR;
+        (void)APP_OUT(a, MFLC_MSG_ERROR, error);
         a->out.u.error.msg_id = MFLC_MSG_HELLO;
         a->out.u.error.code = MFLC_ERROR_VERSION;
         a->out.u.error.detail = MFLC_SCHEMA_HASH;
@@ -850,9 +1005,7 @@ static void on_hello(app_t *a, bool v1_framing)
         l->nonce = nonce;
         a->paired = true;
     }
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_HELLO_ACK;
-    mflc_hello_ack_t *k = &a->out.u.hello_ack;
+    mflc_hello_ack_t *k = APP_OUT(a, MFLC_MSG_HELLO_ACK, hello_ack);
     k->protocol_version = MFLC_PROTOCOL_VERSION;
     k->schema_hash = MFLC_SCHEMA_HASH;
     k->nonce = nonce;
@@ -865,6 +1018,9 @@ static void on_hello(app_t *a, bool v1_framing)
     v1_framing ? send_v1(a) : app_send(a);
     if (!v1_framing) {
         failsafe_link_alive(&a->fs);
+    }
+    if (match) {
+        send_boot_reports(a);
     }
 }
 
@@ -924,9 +1080,7 @@ static void on_sensor(app_t *a)
         }
     } else if (same_epoch && tick == l->last_tick) {
         l->repeated_ticks++;
-        if (l->act_len) {
-            port_link_write(l->act_frame, l->act_len);
-        }
+        send_kept_act(a);
         return;
     } else if (same_epoch && (int16_t)(tick - l->last_tick) < 0) {
         l->stale++;
@@ -1087,8 +1241,9 @@ static void handle(app_t *a)
 
 void app_feed(app_t *a, const uint8_t *bytes, size_t len)
 {
-    for (size_t i = 0; i < len; i++) {
-        int rc = mflc_deframer_push(&a->rx, bytes[i], &a->in);
+    while (len > 0u) {
+        int rc;
+        size_t used = mflc_deframer_feed(&a->rx, bytes, len, &a->in, &rc);
         if (rc == 1) {
             handle(a);
         } else if (rc < 0 && a->paired && a->link.bad_notified < 4u) {
@@ -1097,25 +1252,89 @@ void app_feed(app_t *a, const uint8_t *bytes, size_t len)
             a->link.bad_notified++;
             send_error(a, 0, rc, a->rx.errors);
         }
+        bytes += used;
+        len -= used;
     }
 }
 
-void app_run(void)
+void app_use_can(app_t *a, uint8_t node)
+{
+    a->can.on = true;
+    a->can.node = node;
+    mflc_can_rx_init(&a->can.rx, node);
+}
+
+void app_feed_can(app_t *a, const mflc_can_frame_t *f)
+{
+    int rc = mflc_can_rx_push(&a->can.rx, f, port_millis(), &a->in);
+    if (rc == 1) {
+        handle(a);
+    } else if (rc < 0 && a->paired && a->link.bad_notified < 4u) {
+        /* as on serial: the host learns at once that a message was lost and sends again */
+        a->link.bad_notified++;
+        send_error(a, 0, rc, a->can.rx.errors);
+    }
+}
+
+/* Up to 32 received CAN frames into the app; true if the port may hold more. */
+static bool poll_can(app_t *a)
+{
+    port_can_frame_t pf;
+    mflc_can_frame_t f;
+    for (unsigned i = 0; i < 32u; i++) {
+        if (!port_can_recv(&pf)) {
+            return false;
+        }
+        f.id = pf.id;
+        f.len = pf.len;
+        f.ext = (pf.flags & PORT_CAN_EXT) != 0u;
+        f.rtr = (pf.flags & PORT_CAN_RTR) != 0u;
+        memcpy(f.data, pf.data, sizeof f.data);
+        app_feed_can(a, &f);
+    }
+    return true;
+}
+
+/* noinline: the reset and stall reports name the main loop by this symbol (tests, bench/insn_per_tick.py) */
+__attribute__((noinline)) void app_run(void)
 {
     static app_t app;
-    static uint8_t buf[64];
     app_init(&app);
+    if (MFLC_APP_CAN && port_link_kind() == PORT_LINK_CAN) {
+        app_use_can(&app, port_can_node());
+        send_boot_reports(&app);
+        for (;;) {
+            port_watchdog_feed(); /* the port resets the processor when this loop stops */
+            bool more = poll_can(&app);
+            if (port_tick_due()) {
+                (void)mflc_can_rx_expire(&app.can.rx, port_millis(), APP_CAN_REASSEMBLY_MS);
+                app_timer_tick(&app);
+                if (port_tick_due()) {
+                    failsafe_overrun(&app.fs);
+                }
+                continue;
+            }
+            if (!more) {
+                port_idle();
+            }
+        }
+    }
     /* a leading delimiter ends whatever the line held before boot */
     static const uint8_t zero = 0;
     port_link_write(&zero, 1);
+    send_boot_reports(&app);
     for (;;) {
-        size_t n = port_link_read(buf, sizeof buf);
+        port_watchdog_feed(); /* the port resets the processor when this loop stops */
+        const uint8_t *bytes;
+        size_t n = port_link_peek(&bytes);
         if (n) {
-            app_feed(&app, buf, n);
-            if (n == sizeof buf) {
-                continue; /* more may be waiting */
+            /* in place: the port's receive buffer is decoded without a copy (a batch of at most 256 bytes, so
+             * a flood of input still lets the tick below run) */
+            if (n > 256u) {
+                n = 256u;
             }
-            /* else no second read that finds nothing: port_idle() returns at once if a byte came meanwhile */
+            app_feed(&app, bytes, n);
+            port_link_consume(n);
         }
         if (port_tick_due()) {
             app_timer_tick(&app);
@@ -1123,6 +1342,9 @@ void app_run(void)
                 failsafe_overrun(&app.fs);
             }
             continue;
+        }
+        if (n) {
+            continue; /* more may be waiting (the rest of a wrapped ring) */
         }
         port_idle();
     }

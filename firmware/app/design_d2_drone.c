@@ -45,6 +45,7 @@ static int d2d_configure(app_t *a)
     d->cfg.renew_ticks = (uint32_t)P(D2D_RENEW);
     d->cfg.max_angle = lim;
     d->cfg.yaw_hold = P(D2D_YAW_HOLD);
+    d->cfg.pd_latch = P(D2D_PD_LATCH) != 0;
     return d2_drone_init(&d->ctrl, &d->cfg, app_from_raw(d->goal_mm[0], 1000), app_from_raw(d->goal_mm[1], 1000));
 }
 
@@ -219,9 +220,7 @@ static void d2d_tick(app_t *a, bool running)
         flags |= MFLC_ACT_DRONE_FLAGS_FAILSAFE;
     }
 
-    memset(&a->out, 0, sizeof a->out);
-    a->out.id = MFLC_MSG_ACT_DRONE;
-    mflc_act_drone_t *o = &a->out.u.act_drone;
+    mflc_act_drone_t *o = APP_OUT(a, MFLC_MSG_ACT_DRONE, act_drone);
     o->tick = in->tick;
     o->att[0] = app_to_raw16(att.roll, 10000);
     o->att[1] = app_to_raw16(att.pitch, 10000);

@@ -54,7 +54,11 @@ def connection(firmware: str) -> str:
 def cmd_list(_: argparse.Namespace) -> int:
     from mflc import designs
 
-    for p in sorted(EXPERIMENTS.glob("*.toml")):
+    files = sorted(EXPERIMENTS.glob("*.toml"))
+    if not files:
+        raise MflcError(f"no experiment files in {EXPERIMENTS}: the installation is incomplete; reinstall the package "
+                        "(pip install mflc, or pip install -e . in a checkout)")
+    for p in files:
         try:
             print(f"{p.stem:28s} {designs.load(p).describe()}")
         except MflcError as e:
@@ -106,16 +110,32 @@ def _idlest_cpu(cpus: list[int], window_s: float = 0.05) -> int:
         return cpus[os.getpid() % len(cpus)]
 
 
+def with_can_log(firmware: str, path: str) -> str:
+    """The CAN connection string with a capture to path (the transport's log= option)."""
+    if not firmware.startswith("can:"):
+        raise ConfigError(f"--can-log needs a CAN firmware (--firmware can:INTERFACE:CHANNEL), not {firmware!r}")
+    if "log=" in firmware.partition("?")[2]:
+        raise ConfigError("--can-log and a log= option in the connection string: give one")
+    return f"{firmware}{'&' if '?' in firmware else '?'}log={path}"
+
+
 def run_slug(firmware: str) -> str:
-    """A run-directory name for a firmware connection string: ``native``, ``qemu``, ``dev-ttyACM0``,
-    ``socket-127.0.0.1-5760``, ``can-slcan-dev-ttyACM0``... (distinct strings give distinct names)."""
+    """A run-directory name for a firmware connection string, one path component, readable and distinct.
+
+    ``native`` and ``qemu`` (and any string made only of letters, digits, ``.``, ``_`` and ``-``) name their
+    folder as they are; any other string (a device path such as ``/dev/ttyACM0``, ``socket://HOST:PORT``,
+    ``can:socketcan:can0``, a ``faults:`` string) is reduced to those characters and followed by eight hex
+    digits of its CRC-32, so that two strings that reduce alike (``can:a:b`` and ``can:a/b``) still get two
+    folders: ``dev-ttyACM0-1f0e3a5c``. Never absolute, never ``.`` or ``..``, at most 72 characters.
+    """
     import re
     import zlib
 
-    slug = re.sub(r"[^A-Za-z0-9._]+", "-", firmware).strip("-.") or "firmware"
-    if slug != firmware and len(slug) > 60:
-        slug = slug[:51] + "-" + f"{zlib.crc32(firmware.encode()) & 0xFFFFFFFF:08x}"
-    return slug
+    slug = re.sub(r"[^A-Za-z0-9._-]+", "-", firmware).strip("-.")
+    if slug == firmware and slug and len(slug) <= 72:
+        return slug
+    tag = f"{zlib.crc32(firmware.encode()) & 0xFFFFFFFF:08x}"
+    return f"{slug[:63].rstrip('-.') or 'firmware'}-{tag}"
 
 
 def _open_design(exp: str, seed: int | None, overrides: Sequence[str] = ()):  # noqa: ANN202
@@ -132,7 +152,8 @@ def _open_link(firmware: str, pin: str | None):  # noqa: ANN202
     from mflc.link.client import open_firmware
 
     conn = connection(firmware)
-    local = conn.startswith(("native", "qemu", "faults:native", "faults:qemu"))
+    local = conn.startswith(("native", "inproc", "qemu", "faults:native", "faults:inproc", "faults:qemu",
+                             "can:slcan:native", "can:slcan:qemu"))
     old_affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     if local:
         pin_cpu(pin)  # the firmware process started next inherits the CPU
@@ -144,9 +165,9 @@ def _open_link(firmware: str, pin: str | None):  # noqa: ANN202
         raise
 
 
-def write_run(design: Any, fw: Any, prog: Any, summary: dict[str, Any], run_dir: Path) -> None:
+def write_run(design: Any, fw: Any, prog: Any, summary: dict[str, Any], run_dir: Path, figures: bool = True) -> None:
     """The run's outputs: knowledge, the tables as pushed and as read back from the firmware, trials, results,
-    figures."""
+    figures (unless ``figures`` is false)."""
     import zlib
 
     np.savez(run_dir / "knowledge.npz", **design.knowledge())
@@ -156,21 +177,32 @@ def write_run(design: Any, fw: Any, prog: Any, summary: dict[str, Any], run_dir:
         suffix = "" if spec.table_id == 0 else f"_{spec.table_id}"
         np.save(run_dir / f"table_q3_12{suffix}.npy", img)
         # the firmware's own table, read back: what the board would keep running
-        fw_table = fw.pull_table(spec.table_id, spec.n_states, spec.n_actions)
+        if spec.sparse:  # the records of the rows that differ from the default (the final push compacted them)
+            from mflc.learning.rules import quantise
+
+            dflt = int(quantise(spec.default_value, spec.frac_bits))
+            n_rec = int(np.count_nonzero(np.any(img != dflt, axis=1)))
+            fw_table = fw.pull_sparse_table(spec.table_id, n_rec, spec.n_states, spec.n_actions, default_value=dflt)
+        else:
+            fw_table = fw.pull_table(spec.table_id, spec.n_states, spec.n_actions)
         np.save(run_dir / f"firmware_table{suffix}.npy", fw_table)
         crcs[str(spec.table_id)] = int(zlib.crc32(fw_table.astype("<i2").tobytes()))
     summary["firmware_table_crc32"] = crcs["0"]
     summary["firmware_tables_crc32"] = crcs
     (run_dir / "trials.json").write_text(json.dumps(prog.trials))
     (run_dir / "results.json").write_text(json.dumps(summary, indent=2))
-    design.figures(prog, summary, run_dir)
+    if figures:
+        design.figures(prog, summary, run_dir)
 
 
 def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: int | None = None,
                  out: Path | None = None, resume: bool = False, checkpoint_every: int = 100,
                  progress: bool = True, quiet: bool = False, pin: str | None = None,
-                 overrides: Sequence[str] = ()) -> tuple[dict[str, Any], Path]:
-    """Trains one experiment end to end; returns its summary and the run directory."""
+                 overrides: Sequence[str] = (), callbacks: Sequence[Any] = (),
+                 figures: bool = True) -> tuple[dict[str, Any], Path]:
+    """Trains one experiment end to end; returns its summary and the run directory. ``callbacks`` are added to
+    the loop's (a MAVLink monitor, mflc.gcs; a sweep's progress reporter, mflc.sweep); ``figures``: write the
+    run's PNG figures."""
     from mflc.training import CheckpointCallback, ProgressBar, Trainer
 
     design = _open_design(exp, seed, overrides)
@@ -183,7 +215,8 @@ def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: in
         if trials is not None:
             total = trials if total is None else min(total, trials)
         bar = ProgressBar(total, design.name, enabled=progress)
-        tr = Trainer(design, fw, callbacks=[bar, CheckpointCallback(ckpt, checkpoint_every)], max_trials=trials)
+        tr = Trainer(design, fw, callbacks=[bar, CheckpointCallback(ckpt, checkpoint_every), *callbacks],
+                     max_trials=trials)
         if resume and ckpt.exists():
             tr.load(ckpt)
             bar.bar.update(tr.prog.trial)
@@ -197,7 +230,7 @@ def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: in
             summary["tracking"] = tr.rig.tracking_summary()  # an external tracker and the host's filter
         if hasattr(fw.t, "counts"):
             summary["faults"] = dict(fw.t.counts)  # what a fault injector (faults:...) did
-        write_run(design, fw, prog, summary, run_dir)
+        write_run(design, fw, prog, summary, run_dir, figures)
         if not quiet:
             print(design.headline(summary) if hasattr(design, "headline") else _headline(design, summary, wall))
             print(f"results: {run_dir / 'results.json'}")
@@ -216,15 +249,72 @@ def _headline(design: Any, summary: dict[str, Any], wall: float) -> str:
             f"({summary['sim_seconds_per_wall_second']:.0f}x real time)")
 
 
+def mavlink_monitor(a: argparse.Namespace) -> Any:
+    """The MAVLink monitor the --mavlink options ask for (connections opened now: a bad URL fails before any
+    training), or None."""
+    if not a.mavlink:
+        for opt in ("mavlink_sysid", "mavlink_compid", "mavlink_key", "mavlink_tlog"):
+            if getattr(a, opt) is not None:
+                raise MflcError(f"--{opt.replace('_', '-')} needs --mavlink URL")
+        return None
+    from mflc.gcs import MavlinkMonitor, signing_key
+
+    key = signing_key(a.mavlink_key) if a.mavlink_key is not None else None
+    return MavlinkMonitor(a.mavlink, sysid=a.mavlink_sysid, compid=a.mavlink_compid, key=key,
+                          tlog=Path(a.mavlink_tlog) if a.mavlink_tlog else None)
+
+
 def cmd_train(a: argparse.Namespace) -> int:
-    run_training(a.experiment, a.firmware, trials=a.trials, seed=a.seed, out=Path(a.out) if a.out else None,
-                 resume=a.resume, checkpoint_every=a.checkpoint_every, progress=not a.no_progress, pin=a.pin,
-                 overrides=a.set)
+    monitor = mavlink_monitor(a)
+    if monitor is not None:
+        print(f"MAVLink: system {monitor.sysid} component {monitor.compid} on {', '.join(a.mavlink)}",
+              file=sys.stderr)
+    try:
+        run_training(a.experiment, a.firmware, trials=a.trials, seed=a.seed, out=Path(a.out) if a.out else None,
+                     resume=a.resume, checkpoint_every=a.checkpoint_every, progress=not a.no_progress, pin=a.pin,
+                     overrides=a.set, callbacks=[monitor] if monitor is not None else [], figures=not a.no_figures)
+    finally:
+        if monitor is not None:
+            monitor.close()
     if a.report:
         from mflc.report import write_report
 
         print(f"report: {write_report(RUNS, Path(a.report))}")
     return 0
+
+
+def cmd_sweep(a: argparse.Namespace) -> int:
+    from mflc.sweep import parse_seeds, robustness_markdown, run_sweep
+
+    seeds = parse_seeds(a.seeds)
+    out = Path(a.out) if a.out else RUNS / "sweep"
+
+    def show(s: dict[str, Any]) -> None:
+        if not a.no_progress:
+            return
+        print(f"{s['experiment']} seed {s['seed']}: table CRC-32 0x{s.get('firmware_table_crc32', 0):08X}, "
+              f"{s['wall_time_s']:.1f} s", flush=True)
+
+    res = run_sweep(a.experiments, seeds, runner=run_training, open_design=_open_design, slug=run_slug(a.firmware),
+                    firmware=a.firmware,
+                    trials=a.trials, overrides=a.set, out=out, address=a.address, workers=a.workers,
+                    max_retries=a.retries, progress=not a.no_progress, on_result=show, figures=a.figures,
+                    command=_sweep_command(a))
+    print("\n".join(robustness_markdown(json.loads(Path(res.paths["json"]).read_text()))))
+    print(f"sweep: {res.paths['json']}, {res.paths['markdown']}")
+    return 0
+
+
+def _sweep_command(a: argparse.Namespace) -> str:
+    """The command line of a sweep, as the report quotes it."""
+    words = ["mflc", "sweep", *a.experiments, "--seeds", a.seeds]
+    for opt in ("firmware", "address", "workers", "trials"):
+        v = getattr(a, opt)
+        if v is not None and not (opt == "firmware" and v == "native"):
+            words += [f"--{opt}", str(v)]
+    for kv in a.set:
+        words += ["--set", kv]
+    return " ".join(words)
 
 
 def cmd_eval(a: argparse.Namespace) -> int:
@@ -344,23 +434,53 @@ def cmd_report(a: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="mflc", description="multi-function learning control: host CLI")
+    ap.add_argument("-v", "--verbose", action="count", default=0,
+                    help="log what the library does (-v: connections and configuration, -vv: retries, trials)")
     sub = ap.add_subparsers(dest="cmd", required=True)
     sub.add_parser("list", help="list the experiments").set_defaults(func=cmd_list)
 
     t = sub.add_parser("train", help="train an experiment through the firmware")
     t.add_argument("experiment")
-    t.add_argument("--firmware", default="native", help="native (default, simulated rig) | qemu | connection string")
+    t.add_argument("--firmware", default="native", help="native (default, simulated rig) | inproc | qemu | connection string")
     t.add_argument("--trials", type=int, help="stop after this many trials (default: the seed's schedule)")
     t.add_argument("--seed", type=int)
     t.add_argument("--out", help="run directory (default runs/<experiment>/<firmware>)")
     t.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
     t.add_argument("--checkpoint-every", type=int, default=100, help="trials between checkpoints")
     t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--no-figures", action="store_true",
+                   help="write no PNG figures (results, trials and tables only; sweeps over seeds)")
     t.add_argument("--report", help="also write the Markdown report to this path")
     t.add_argument("--pin", default="auto", help="CPU for the trainer and a local firmware: auto | none | N")
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a key of the experiment file (TOML value), e.g. schedule.trials_per_target=20")
+    g = t.add_argument_group("MAVLink ground-station monitoring (docs/GCS.md)")
+    g.add_argument("--mavlink", action="append", default=[], metavar="URL",
+                   help="publish the run as a MAVLink 2 system on this pymavlink connection (repeatable): "
+                        "udpout:127.0.0.1:14550 (QGroundControl), udpin:0.0.0.0:14551, tcpin:0.0.0.0:5760, "
+                        "/dev/ttyUSB0")
+    g.add_argument("--mavlink-sysid", type=int, help="MAVLink system id (default: the lowest one free on this machine)")
+    g.add_argument("--mavlink-compid", type=int, help="MAVLink component id (default 1; 191 beside a MAVLink vehicle)")
+    g.add_argument("--mavlink-key", metavar="KEY",
+                   help="MAVLink 2 signing: 64 hex digits, a passphrase (SHA-256, as MAVProxy's 'signing key'), or "
+                        "@FILE; unsigned parameter writes and commands are then refused")
+    g.add_argument("--mavlink-tlog", metavar="PATH", help="write a telemetry log (.tlog) of the MAVLink traffic")
     t.set_defaults(func=cmd_train)
+
+    sw = sub.add_parser("sweep", help="train experiments over many seeds on Ray: the robustness table")
+    sw.add_argument("experiments", nargs="+", metavar="EXP")
+    sw.add_argument("--seeds", required=True, help="seeds: A-B (inclusive), A,B,C or a mix (1-4,9)")
+    sw.add_argument("--firmware", default="native", help="native (default) | qemu: each task starts its own")
+    sw.add_argument("--address", help="a running Ray cluster: auto (started with 'ray start' here) | HOST:PORT "
+                                      "(default: a local Ray started for this sweep)")
+    sw.add_argument("--workers", type=int, help="local Ray: parallel tasks (default: the number of CPUs)")
+    sw.add_argument("--trials", type=int, help="stop each run after this many trials (default: the schedule)")
+    sw.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key of every experiment")
+    sw.add_argument("--retries", type=int, default=3, help="attempts after a failed or killed task (default 3)")
+    sw.add_argument("--out", help="sweep directory (default runs/sweep): run directories, sweep.json, sweep.md")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar; a line per finished run instead")
+    sw.add_argument("--figures", action="store_true", help="also plot each run's figures (seconds per run)")
+    sw.set_defaults(func=cmd_sweep)
 
     e = sub.add_parser("eval", help="evaluate a saved knowledge greedily")
     e.add_argument("experiment")
@@ -394,8 +514,19 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--out", default=str(RUNS / "REPORT.md"))
     r.set_defaults(func=cmd_report)
 
+    for p in (t, e, i, tb):
+        p.add_argument("--can-log", metavar="FILE", help="a CAN firmware (--firmware can:...): capture every frame "
+                       "with python-can's logger (.asc, .blf, .log, .csv, .trc); cantools reads it with protocol/mflc.dbc")
+
     a = ap.parse_args(argv)
+    if a.verbose:
+        import logging
+
+        logging.basicConfig(level=logging.INFO if a.verbose == 1 else logging.DEBUG,
+                            format="%(asctime)s %(name)s: %(message)s")
     try:
+        if getattr(a, "can_log", None):
+            a.firmware = with_can_log(a.firmware, a.can_log)
         return a.func(a)
     except MflcError as ex:
         print(f"mflc: error: {ex}", file=sys.stderr)

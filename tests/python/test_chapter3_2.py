@@ -23,6 +23,8 @@ import pytest
 from conftest import ROOT, build_dir, need
 from mflc.designs.d2_lean import SEED_TABLE_3_3
 
+pytestmark = pytest.mark.slow  # the seed's full schedules: pytest -m "not slow" leaves them out
+
 EXP = "d2_lean_rapid_position"
 
 
@@ -37,6 +39,10 @@ def chapter3_2(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, Path]:
     wall = time.perf_counter() - t0
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads((out / "results.json").read_text())
+    sys.path.insert(0, str(ROOT / "bench"))
+    from common import cartpole_rate  # the reference rate of every speed figure, measured right after the run
+
+    ref = cartpole_rate()
     bench = ROOT / "bench" / "results"
     bench.mkdir(parents=True, exist_ok=True)
     (bench / "chapter3_2.json").write_text(json.dumps({
@@ -47,7 +53,11 @@ def chapter3_2(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, Path]:
         "results": [{"what": f"{EXP}, full schedule ({res['trials']} trials), native firmware, wall time",
                      "value": wall, "unit": "s", "on": "native"},
                     {"what": f"{EXP} simulated seconds per wall second", "value": res["sim_seconds_per_wall_second"],
-                     "unit": "x", "on": "native"}],
+                     "unit": "x", "on": "native"},
+                    {"what": "Gymnasium CartPole-v1 bare steps per second (reference rate, same run)", "value": ref,
+                     "unit": "1/s", "on": "host"},
+                    {"what": f"{EXP} lockstep ticks per second / CartPole-v1 steps per second",
+                     "value": res["ticks"] / res["wall_time_s"] / ref, "unit": "ratio", "on": "native"}],
     }, indent=2))
     print(f"\nchapter 3.2 through the native firmware: {wall:.0f} s wall, "
           f"{res['sim_seconds_per_wall_second']:.0f}x real time")

@@ -167,3 +167,4 @@ def test_a_firmware_without_the_design_is_refused_by_name() -> None:
     tr = Trainer(d, fw, rig=CART.open(fw, d.rig_spec(), seed=1))
     with pytest.raises(ConfigError, match="does not run design D2_LEAN"):
         tr.configure_firmware()
+

@@ -17,7 +17,7 @@ extern "C" {
 #endif
 
 #define MFLC_PROTOCOL_VERSION 2u
-#define MFLC_SCHEMA_HASH 0x76AAC0D7u
+#define MFLC_SCHEMA_HASH 0xA099F371u
 #define MFLC_MAX_PAYLOAD 520u
 #define MFLC_TABLE_CHUNK_SIZE 512u
 #define MFLC_TABLE_GRANULE 32u
@@ -86,6 +86,21 @@ enum mflc_error {
     MFLC_ERROR_SEQUENCE = 16, /* request out of order: one before it was lost (ACK.detail: the sequence id expected) */
 };
 
+/* TEXT.code: what a TEXT event reports (1-9: firmware/app/app.h enum app_event; 10-11 from the port). */
+enum mflc_event {
+    MFLC_EVENT_BOOT = 1, /* firmware started */
+    MFLC_EVENT_FAILSAFE_ENTERED = 2, /* failsafe engaged (link silent or constraint guard) */
+    MFLC_EVENT_FAILSAFE_RELEASED = 3, /* failsafe released: host link back */
+    MFLC_EVENT_GUARD = 4, /* constraint guard tripped or kept */
+    MFLC_EVENT_TABLE_SWAPPED = 5, /* a committed table became active at a tick boundary */
+    MFLC_EVENT_OVERRUN = 6, /* a tick overran its period */
+    MFLC_EVENT_VERSION_MISMATCH = 7, /* handshake refused */
+    MFLC_EVENT_D1_INIT_TIMEOUT = 8, /* D1: initialisation exceeded d1_init_ticks */
+    MFLC_EVENT_UPDATE_LOST = 9, /* a Q update could not be applied (sparse table full) */
+    MFLC_EVENT_RESET = 10, /* why the firmware last reset (after boot and after every HELLO): cause, fault/stall pc, boots since power-on */
+    MFLC_EVENT_CLOCK = 11, /* clock: crystal did not start (warning) or PLL did not lock (critical: control stopped) */
+};
+
 /* Operating mode of the firmware. */
 enum mflc_mode {
     MFLC_MODE_IDLE = 0, /* no control; actuators at their safe output */
@@ -99,6 +114,19 @@ enum mflc_policy {
     MFLC_POLICY_GREEDY = 0, /* argmax, ties to the lowest index */
     MFLC_POLICY_EPSILON_GREEDY = 1, /* uniform random action with probability epsilon */
     MFLC_POLICY_ROULETTE = 2, /* probability proportional to shifted value */
+};
+
+/* Why the firmware last reset (TELEMETRY.reset_cause; firmware/port/port.h enum port_reset_cause). */
+enum mflc_reset_cause {
+    MFLC_RESET_CAUSE_UNKNOWN = 0, /* no reset flags (QEMU models none) */
+    MFLC_RESET_CAUSE_POWER_ON = 1, /* power-on, or a native process start */
+    MFLC_RESET_CAUSE_PIN = 2, /* reset pin (button, debugger) */
+    MFLC_RESET_CAUSE_SOFTWARE = 3, /* software reset request */
+    MFLC_RESET_CAUSE_WATCHDOG = 4, /* independent watchdog expired */
+    MFLC_RESET_CAUSE_STALL = 5, /* main loop stalled with interrupts on: reset by the port */
+    MFLC_RESET_CAUSE_FAULT = 6, /* fault or unexpected exception: reset by the port */
+    MFLC_RESET_CAUSE_BROWNOUT = 7, /* supply below the brown-out level */
+    MFLC_RESET_CAUSE_LOW_POWER = 8, /* low-power management reset */
 };
 
 /* Control section that ran (ACT_CART.section, TELEMETRY.section); the drone and the robot use LEARNED/PD/SAFE. */
@@ -493,6 +521,9 @@ typedef struct {
     uint16_t failsafes; /* times the failsafe engaged */
     uint16_t rx_errors; /* frames dropped for CRC, COBS or length errors */
     uint32_t decisions; /* decisions (knowledge renewals) taken */
+    uint16_t link_overruns; /* link bytes lost since boot: UART overrun or receive ring full */
+    uint16_t link_framing; /* link bytes received with a UART framing or noise error since boot */
+    uint8_t reset_cause; /* why the firmware last reset */
 } mflc_telemetry_t;
 
 /* TEXT (both): A human-readable event (failsafe engaged/released, table swapped, errors). */
@@ -639,6 +670,7 @@ enum mflc_param_type { MFLC_PARAM_I32 = 0, MFLC_PARAM_Q16 = 1, MFLC_PARAM_U32 = 
 #define MFLC_PARAM_D2D_MAX_ANGLE 98u /* D2 drone: |roll|, |pitch|, |yaw| target limit [rad] */
 #define MFLC_PARAM_D2D_YAW_HOLD 99u /* D2 drone: yaw target in PD mode and failsafe [rad] */
 #define MFLC_PARAM_D2D_THRUST 100u /* D2 drone: collective thrust of ACT_DRONE (0..1; 0.5 hover, the vehicle holds z = 1 m) */
+#define MFLC_PARAM_D2D_PD_LATCH 101u /* D2 drone: 1 = once inside d2d_capture the PD keeps the vehicle until the episode ends (no learned decisions after the capture); 0 = the learned control takes over again outside the circle */
 #define MFLC_PARAM_D3_G_MIN 110u /* D3 goal agent state axis dG: first grid point [m] (Table 4.2) */
 #define MFLC_PARAM_D3_G_MAX 111u /* D3 state axis dG: last grid point [m] */
 #define MFLC_PARAM_D3_G_STEP 112u /* D3 state axis dG: grid step [m] */
@@ -654,14 +686,16 @@ enum mflc_param_type { MFLC_PARAM_I32 = 0, MFLC_PARAM_Q16 = 1, MFLC_PARAM_U32 = 
 #define MFLC_PARAM_D3_GOAL_RADIUS 122u /* D3: EXPERIENCE success bit when goal_dist <= goal_radius [m] */
 #define MFLC_PARAM_D3_STATE_DIMS 123u /* D3 agent states: 1 signed distances dG, dO (11 / 9 states); 2 the seed's {dX, dY} in the robot frame (forward, left: 121 / 81 states) */
 #define MFLC_PARAM_D3_AGENTS 124u /* D3 learning agents merged (eq. 4.7): bit0 goal attainment (table 0), bit1 obstacle avoidance (table 1); 1 or 2 = one agent alone (training phases 1 and 2 of seed 4.5), 3 = the compound function */
-#define MFLC_PARAM_COUNT 101u
+#define MFLC_PARAM_COUNT 102u
 
 typedef struct {
     uint16_t id;
     uint8_t type;      /* enum mflc_param_type */
     uint8_t idle_only; /* settable only in mode IDLE */
     int32_t min, max, def; /* raw values (Q16.16 for MFLC_PARAM_Q16) */
-    const char *name;
+#ifndef MFLC_CODEC_FIRMWARE
+    const char *name; /* not in firmware images: they never print it */
+#endif
 } mflc_param_info_t;
 
 /* All parameters, sorted by id. */
@@ -669,7 +703,9 @@ extern const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT];
 
 /* Static facts about one message id. */
 typedef struct {
-    const char *name;
+#ifndef MFLC_CODEC_FIRMWARE
+    const char *name; /* not in firmware images: they never print it */
+#endif
     uint8_t id;
     uint8_t crc_extra; /* schema fingerprint mixed into the frame CRC */
     uint8_t priority;  /* CAN priority class, 0 highest */

@@ -1,7 +1,13 @@
 /* port_posix.c - port.h as a native process: the link is stdio, a pty, TCP, a unix socket or two fds.
  *
  *   mflc_fw [--link stdio | pty | tcp:[HOST:]PORT | tcp-listen:[HOST:]PORT | unix:PATH | unix-listen:PATH
- *            | fd:IN,OUT] [--free-running | --lockstep]
+ *            | fd:IN,OUT] [--bus serial | slcan] [--can-node N] [--free-running | --lockstep]
+ *
+ * --bus slcan makes the link a CAN bus: the link carries SLCAN lines (firmware/core/proto/slcan.h), so with
+ * --link pty python-can's `slcan` interface reaches the firmware as through a USB-CAN adaptor.
+ * --bus socketcan:IFACE (Linux) makes the firmware a node on a SocketCAN interface (can0, vcan0); --link is
+ * then unused. A raw CAN socket filtered to this node's identifiers; no end of file (the process runs until
+ * it is stopped).
  *
  * The 100 Hz timer is CLOCK_MONOTONIC; port_idle() poll()s the link until the next tick is due. End of
  * file on the link (peer closed the pipe or socket) ends the process with status 0. Messages for tools
@@ -11,6 +17,8 @@
 #define _GNU_SOURCE /* ppoll, accept4, posix_openpt, cfmakeraw */
 
 #include "port.h"
+
+#include "slcan_link.h"
 
 #include <errno.h>
 #include <fcntl.h>
@@ -27,6 +35,12 @@
 #include <termios.h>
 #include <time.h>
 #include <unistd.h>
+#ifdef __linux__
+#include <linux/can.h>
+#include <linux/can/raw.h>
+#include <net/if.h>
+#include <sys/ioctl.h>
+#endif
 
 #define TICK_NS 10000000LL /* 10 ms */
 #define NS_PER_S 1000000000LL
@@ -36,6 +50,10 @@
 void app_run(void);
 
 static const char *link_spec = "stdio";
+static uint8_t link_kind = PORT_LINK_SERIAL;
+static uint8_t can_node = 1;
+static const char *socketcan_iface; /* --bus socketcan:IFACE */
+static int can_fd = -1;
 static int link_in = -1;
 static int link_out = -1;
 static int pty_slave = -1; /* kept open so the master never sees EIO while no client is attached */
@@ -53,6 +71,10 @@ static void usage(FILE *f, const char *argv0)
             "  --link unix:PATH             connect to a unix stream socket\n"
             "  --link unix-listen:PATH      accept one client on a unix socket; prints 'UNIX <path>'\n"
             "  --link fd:IN,OUT             use inherited file descriptors\n"
+            "  --bus serial                 the link carries COBS frames (default)\n"
+            "  --bus slcan                  the link is a CAN bus in SLCAN lines (python-can interface slcan)\n"
+            "  --bus socketcan:IFACE        a node on a SocketCAN interface (can0, vcan0; Linux); --link unused\n"
+            "  --can-node N                 this firmware's CAN node, 1..7 (default 1)\n"
             "  --free-running / --lockstep  accepted for scripts; the host selects the mode over the link\n",
             argv0);
 }
@@ -245,10 +267,48 @@ static void link_eof(void)
     exit(0);
 }
 
+#ifdef __linux__
+/* A raw CAN socket on iface, receiving only standard data frames of this node. */
+static int open_socketcan(const char *iface)
+{
+    int fd = socket(PF_CAN, SOCK_RAW | SOCK_CLOEXEC, CAN_RAW);
+    if (fd < 0)
+        die("socket(PF_CAN)");
+    struct ifreq ifr;
+    memset(&ifr, 0, sizeof ifr);
+    if (strlen(iface) >= sizeof ifr.ifr_name)
+        die_msg("CAN interface name too long");
+    snprintf(ifr.ifr_name, sizeof ifr.ifr_name, "%s", iface);
+    if (ioctl(fd, SIOCGIFINDEX, &ifr) != 0)
+        die(iface);
+    struct can_filter f = {.can_id = can_node, .can_mask = 0x7u | CAN_EFF_FLAG | CAN_RTR_FLAG};
+    if (setsockopt(fd, SOL_CAN_RAW, CAN_RAW_FILTER, &f, sizeof f) != 0)
+        die("CAN_RAW_FILTER");
+    struct sockaddr_can sa;
+    memset(&sa, 0, sizeof sa);
+    sa.can_family = AF_CAN;
+    sa.can_ifindex = ifr.ifr_ifindex;
+    if (bind(fd, (struct sockaddr *)&sa, sizeof sa) != 0)
+        die("bind CAN");
+    fprintf(stderr, "SOCKETCAN %s\n", iface);
+    fflush(stderr);
+    return fd;
+}
+#endif
+
 void port_init(void)
 {
     /* a closed peer shows up as EPIPE from write(), not as a signal */
     signal(SIGPIPE, SIG_IGN);
+#ifdef __linux__
+    if (socketcan_iface) {
+        can_fd = open_socketcan(socketcan_iface);
+        link_in = link_out = can_fd; /* port_idle() waits on it */
+        t0_ns = now_ns();
+        next_tick_ns = t0_ns + TICK_NS;
+        return;
+    }
+#endif
     open_link();
     t0_ns = now_ns();
     next_tick_ns = t0_ns + TICK_NS;
@@ -268,6 +328,26 @@ size_t port_link_read(uint8_t *buf, size_t cap)
     if (n == 0 || (errno != EINTR && errno != EAGAIN))
         link_eof(); /* EOF, or EIO from a pty whose peer is gone */
     return 0;
+}
+
+/* port_link_peek(): one read() into a buffer, handed out until consumed */
+static uint8_t peek_buf[4096];
+static size_t peek_len, peek_off;
+
+size_t port_link_peek(const uint8_t **data)
+{
+    if (peek_off == peek_len) {
+        peek_off = peek_len = 0;
+        peek_len = port_link_read(peek_buf, sizeof peek_buf);
+    }
+    *data = peek_buf + peek_off;
+    return peek_len - peek_off;
+}
+
+void port_link_consume(size_t n)
+{
+    size_t left = peek_len - peek_off;
+    peek_off += n < left ? n : left;
 }
 
 void port_link_write(const uint8_t *buf, size_t len)
@@ -315,6 +395,89 @@ void port_idle(void)
     (void)ppoll(&p, 1, &ts, NULL); /* returns on data, EOF/hang-up, the tick deadline or a signal */
 }
 
+uint8_t port_link_kind(void)
+{
+    return link_kind;
+}
+
+bool port_can_recv(port_can_frame_t *f)
+{
+    if (link_kind != PORT_LINK_CAN)
+        return false;
+#ifdef __linux__
+    if (can_fd >= 0) {
+        struct can_frame cf;
+        ssize_t n = recv(can_fd, &cf, sizeof cf, MSG_DONTWAIT);
+        if (n != (ssize_t)sizeof cf)
+            return false; /* nothing pending (or a short read: not a classic frame) */
+        f->flags = (uint8_t)(((cf.can_id & CAN_EFF_FLAG) ? PORT_CAN_EXT : 0u) | ((cf.can_id & CAN_RTR_FLAG) ? PORT_CAN_RTR : 0u));
+        f->id = cf.can_id & ((cf.can_id & CAN_EFF_FLAG) ? CAN_EFF_MASK : CAN_SFF_MASK);
+        f->len = cf.can_dlc > 8 ? 8 : cf.can_dlc;
+        memcpy(f->data, cf.data, sizeof f->data);
+        return true;
+    }
+#endif
+    return slcan_link_recv(f);
+}
+
+bool port_can_send(const port_can_frame_t *f)
+{
+    if (link_kind != PORT_LINK_CAN)
+        return false;
+#ifdef __linux__
+    if (can_fd >= 0) {
+        struct can_frame cf;
+        memset(&cf, 0, sizeof cf);
+        cf.can_id = (f->flags & PORT_CAN_EXT) ? ((f->id & CAN_EFF_MASK) | CAN_EFF_FLAG) : (f->id & CAN_SFF_MASK);
+        if (f->flags & PORT_CAN_RTR)
+            cf.can_id |= CAN_RTR_FLAG;
+        cf.can_dlc = f->len > 8 ? 8 : f->len;
+        memcpy(cf.data, f->data, sizeof cf.data);
+        for (int tries = 0; tries < 100; tries++) {
+            if (write(can_fd, &cf, sizeof cf) == (ssize_t)sizeof cf)
+                return true;
+            if (errno != ENOBUFS && errno != EAGAIN && errno != EINTR)
+                return false;
+            struct pollfd p = {.fd = can_fd, .events = POLLOUT};
+            (void)poll(&p, 1, 10); /* the interface's queue is full: wait for room, bounded */
+        }
+        return false;
+    }
+#endif
+    return slcan_link_send(f);
+}
+
+uint8_t port_can_node(void)
+{
+    return can_node;
+}
+
+void port_link_errors(uint32_t *overruns, uint32_t *framing)
+{
+    *overruns = 0; /* a byte stream without a UART: nothing is lost below the application */
+    *framing = 0;
+}
+
+void port_watchdog_feed(void)
+{
+    /* no watchdog: a hung process is the supervisor's business (the harness times it out) */
+}
+
+uint8_t port_reset_cause(void)
+{
+    return PORT_RESET_POWER_ON; /* every start of the process is a fresh start */
+}
+
+bool port_boot_report(unsigned index, uint8_t *severity, uint16_t *code, char *text, size_t cap)
+{
+    (void)index;
+    (void)severity;
+    (void)code;
+    (void)text;
+    (void)cap;
+    return false; /* nothing to report: a process starts clean */
+}
+
 uint8_t port_board(void)
 {
     return PORT_BOARD_POSIX;
@@ -333,6 +496,32 @@ int main(int argc, char **argv)
             link_spec = argv[++i];
         } else if (strncmp(argv[i], "--link=", 7) == 0) {
             link_spec = argv[i] + 7;
+        } else if (strcmp(argv[i], "--bus") == 0 && i + 1 < argc) {
+            const char *b = argv[++i];
+            if (strcmp(b, "slcan") == 0) {
+                link_kind = PORT_LINK_CAN;
+            } else if (strncmp(b, "socketcan:", 10) == 0 && b[10] != '\0') {
+#ifdef __linux__
+                link_kind = PORT_LINK_CAN;
+                socketcan_iface = b + 10;
+#else
+                fprintf(stderr, "mflc_fw: SocketCAN needs Linux\n");
+                return 2;
+#endif
+            } else if (strcmp(b, "serial") == 0) {
+                link_kind = PORT_LINK_SERIAL;
+            } else {
+                fprintf(stderr, "mflc_fw: unknown bus '%s' (serial, slcan or socketcan:IFACE)\n", b);
+                return 2;
+            }
+        } else if (strcmp(argv[i], "--can-node") == 0 && i + 1 < argc) {
+            char *end;
+            long n = strtol(argv[++i], &end, 10);
+            if (*end != '\0' || n < 1 || n > 7) {
+                fprintf(stderr, "mflc_fw: --can-node must be 1..7, not '%s'\n", argv[i]);
+                return 2;
+            }
+            can_node = (uint8_t)n;
         } else if (strcmp(argv[i], "--free-running") == 0 || strcmp(argv[i], "--lockstep") == 0) {
             /* the timer runs either way; the application selects the mode (see README.md) */
         } else if (strcmp(argv[i], "--help") == 0 || strcmp(argv[i], "-h") == 0) {

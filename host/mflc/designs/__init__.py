@@ -4,6 +4,7 @@
 |---|---|---|---|
 | ``D1`` | :class:`~mflc.designs.d1.D1` | ch. 2, substitute targets (swing-up) | cart |
 | ``D2_LEAN`` | :class:`~mflc.designs.d2_lean.D2Lean` | ch. 3.2, rapid position control by the lean angle | cart |
+| ``D2_DRONE`` | :class:`~mflc.designs.d2_drone.D2Drone` | ch. 3.3, the drone among obstacles (three knowledges) | drone |
 | ``D3`` | :class:`~mflc.designs.d3.D3` | ch. 4, compound function: goal attainment and obstacle avoidance | robot |
 """
 
@@ -21,7 +22,7 @@ __all__ = ["DESIGNS", "EXPERIMENTS", "Design", "Progress", "TableSpec", "TrialPl
            "trial_seed"]
 
 #: the seed's experiment files
-EXPERIMENTS = Path(__file__).resolve().parents[3] / "experiments"
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"  # the package data (a symlink to experiments/ in a checkout)
 
 
 def find_experiment(name: str) -> Path:
@@ -53,8 +54,14 @@ def _d3(doc: dict[str, Any], where: str, seed: int | None) -> Design:
     return D3(parse_d3(doc, where), seed)
 
 
+def _d2_drone(doc: dict[str, Any], where: str, seed: int | None) -> Design:
+    from mflc.designs.d2_drone import D2Drone, parse_d2_drone
+
+    return D2Drone(parse_d2_drone(doc, where), seed)
+
+
 #: experiment.design -> builder of the adapter from a parsed experiment document
-DESIGNS = {"D1": _d1, "D2_LEAN": _d2_lean, "D3": _d3}
+DESIGNS = {"D1": _d1, "D2_LEAN": _d2_lean, "D2_DRONE": _d2_drone, "D3": _d3}
 
 
 def parse(doc: dict[str, Any], where: str = "<experiment>", *, seed: int | None = None) -> Design:

@@ -306,7 +306,7 @@ class D3(Design):
 
     def end_trial(self, k: int, ended: M.ExperienceMsg | None, plan: TrialPlan, prog: Progress) -> dict[str, Any] | None:
         path = self._path
-        length = float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(path, path[1:])))
+        length = float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(path, path[1:], strict=False)))
         dq = [float(np.abs(self.q_goal - self._q_before[0]).sum()), float(np.abs(self.q_obst - self._q_before[1]).sum())]
         reason = self._end or ("field" if ended is None or not self._reached else "goal")
         rec = {"k": k, "phase": self._phase, "index": self._j, "goal": self._j % len(self.goals),

@@ -90,6 +90,10 @@ _SCHEMA: list[tuple[str, str, str, Callable[[Any], bool] | None, str]] = [
     ("decision.roulette_floor", "roulette_floor", "num", _pos, "must be > 0"),
     ("decision.roulette_power", "roulette_power", "int", lambda v: 1 <= v <= 4, "must be 1..4"),
     ("decision.epsilon", "epsilon", "num", lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+    ("decision.greedy_rehearsal_from", "greedy_rehearsal_from", "num", lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+    ("decision.greedy_rehearsal_every", "greedy_rehearsal_every", "int", _nonneg, "must be >= 0"),
+    ("decision.greedy_rehearsal_all_from", "greedy_rehearsal_all_from", "num", lambda v: 0 <= v <= 1,
+     "must be in [0, 1]"),
     ("knowledge.initial", "initial_knowledge", "str:constructed|random", None, ""),
     ("knowledge.constructed_pump", "constructed_pump", "num", None, ""),
     ("knowledge.constructed_centre", "constructed_centre", "num", None, ""),
@@ -117,7 +121,10 @@ _SCHEMA: list[tuple[str, str, str, Callable[[Any], bool] | None, str]] = [
 
 
 #: keys an experiment file may leave out, and the value they then take
-_OPTIONAL: dict[str, Any] = {"constraints.target_interval_m": None}
+_OPTIONAL: dict[str, Any] = {"constraints.target_interval_m": None,
+                             # no greedy rehearsals (docs/D1_DESIGN.md 6c) unless the file asks for them
+                             "decision.greedy_rehearsal_from": 1.0, "decision.greedy_rehearsal_every": 0,
+                             "decision.greedy_rehearsal_all_from": 1.0}
 
 
 def _get(doc: dict[str, Any], dotted: str) -> tuple[bool, Any]:
@@ -185,6 +192,17 @@ def _convert(where: str, key: str, kind: str, v: Any) -> Any:
                                   f"with min < max, got {b!r}")
             out.append(tuple(float(e) for e in b))
         return tuple(out)
+    if kind in ("points2", "points3"):
+        n = int(kind[-1])
+        shape = "[x, y]" if n == 2 else "[x, y, diameter]"
+        if not isinstance(v, list) or not v:
+            raise bad(f"must be a non-empty list of {shape}")
+        pts = []
+        for i, pt in enumerate(v):
+            if not (isinstance(pt, list) and len(pt) == n and all(_isnum(e) for e in pt)):
+                raise ConfigError(f"{where}: {key}[{i}]: must be {shape}, got {pt!r}")
+            pts.append(tuple(float(e) for e in pt))
+        return tuple(pts)
     if kind == "state":
         if not (isinstance(v, list) and len(v) == 4 and all(_isnum(e) for e in v)):
             raise bad("must be [x, xdot, theta, omega]")

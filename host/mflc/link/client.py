@@ -21,6 +21,7 @@ repeated sensor frame from the frame it kept, so a tick never runs twice. `stats
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import struct
@@ -37,6 +38,8 @@ from mflc.errors import (LinkError, LinkTimeoutError, ProtocolError, SessionLost
 from mflc.link.transport import Transport, open_transport
 from mflc.protocol import messages as M
 from mflc.protocol.framing import Deframer, cobs_encode, encode_frame, encode_frame_v1
+
+log = logging.getLogger(__name__)
 
 ERROR_NAMES = {e.value: e.name for e in M.Error}
 
@@ -145,6 +148,7 @@ class FirmwareClient:
         self.stats = LinkStats()
         self._out = bytearray()
         self._msg_based = transport.is_message_based
+        self._t_err_seen = 0  # receive errors the message-based transport counted (CAN reassembly)
         self._byte_s = float(getattr(transport, "byte_time_s", 0.0))
         self._reset_session()
         if not self._msg_based:
@@ -235,6 +239,8 @@ class FirmwareClient:
             else:
                 out += f  # type: ignore[operator]
         self.stats.retransmits += n
+        if n:
+            log.debug("resending %d unanswered request(s)", n)
         if extra is not None:
             if self._msg_based:
                 self.t.send_msg(extra)  # type: ignore[attr-defined]
@@ -258,6 +264,11 @@ class FirmwareClient:
         """Reads once; queues decoded messages (EXPERIENCE in order and once); True if anything arrived."""
         if self._msg_based:
             msgs = self.t.recv_msgs(timeout)  # type: ignore[attr-defined]
+            errs = int(getattr(self.t, "errors", 0))
+            if errs != self._t_err_seen:  # a frame from the firmware was dropped on the bus: resend at once
+                self.stats.rx_errors += errs - self._t_err_seen
+                self._t_err_seen = errs
+                self._bad = True
         else:
             data = self.t.read(timeout)
             if not data:
@@ -473,6 +484,8 @@ class FirmwareClient:
         design = {d.value: d.name for d in M.Design}.get(ack.design, str(ack.design))
         self.info = FirmwareInfo(ack.protocol_version, ack.schema_hash, ack.build_id, board, design, ack.max_tables,
                                  ack.table_capacity, ack.max_payload)
+        log.info("firmware: protocol v%d, schema 0x%08X, board %s, design %s", self.info.protocol_version,
+                 self.info.schema_hash, self.info.board, self.info.design)
         return self.info
 
     def _wait_hello_ack(self, nonce: int, timeout: float) -> M.HelloAckMsg | None:
@@ -708,6 +721,29 @@ class FirmwareClient:
                 raise TableError(f"TABLE_READ answered offset {ch.offset} length {len(ch.data)}, asked {off}/{n}")  # type: ignore[attr-defined]
             out += ch.data  # type: ignore[attr-defined]
         return np.frombuffer(bytes(out), dtype="<i2").reshape(n_states, n_actions).copy()
+
+    def pull_sparse_table(self, table_id: int, n_records: int, n_states: int, n_actions: int,
+                          default_value: int = 0) -> np.ndarray:
+        """Reads the active sparse table's ``n_records`` records back with TABLE_READ, as the dense int16 table
+        [state][action] it stands for (absent states: ``default_value``)."""
+        stride = (4 + 2 * n_actions + 3) & ~3
+        size = n_records * stride
+        out = bytearray()
+        while len(out) < size:
+            off = len(out)
+            n = min(self.chunk_size(), size - off)
+            ch = self.request(M.TableReadMsg(table_id=table_id, offset=off, length=n), M.TableChunkMsg, "TABLE_READ")
+            if ch.offset != off or len(ch.data) != n:  # type: ignore[attr-defined]
+                raise TableError(f"TABLE_READ answered offset {ch.offset} length {len(ch.data)}, asked {off}/{n}")  # type: ignore[attr-defined]
+            out += ch.data  # type: ignore[attr-defined]
+        dense = np.full((n_states, n_actions), default_value, dtype=np.int16)
+        for i in range(n_records):
+            rec = bytes(out[i * stride:(i + 1) * stride])
+            (s,) = struct.unpack_from("<I", rec)
+            if s >= n_states:
+                raise TableError(f"sparse record {i}: state {s} beyond the table's {n_states}")
+            dense[s] = np.frombuffer(rec[4:4 + 2 * n_actions], dtype="<i2")
+        return dense
 
     # -------------------------------------------------------------------------------- lockstep
 

@@ -25,6 +25,7 @@ lockstep exchange is several times faster with both ends on one core).
 
 from __future__ import annotations
 
+import logging
 import os
 import select
 import shutil
@@ -54,6 +55,8 @@ __all__ = [
 REPO_ROOT = Path(__file__).resolve().parents[3]  # host/mflc/link/ -> the checkout
 
 DEFAULT_ICOUNT = "shift=0,sleep=off"
+
+log = logging.getLogger(__name__)
 
 
 class FirmwareError(LinkError):
@@ -142,8 +145,14 @@ class FirmwareProcess:
         with self._stderr_cond:
             return "".join(self._stderr_lines)
 
-    def _start(self, argv: list[str], **popen_kw) -> None:
-        self.proc = subprocess.Popen(argv, stderr=subprocess.PIPE, **popen_kw)
+    def _start(self, argv: list[str], *, merge_stdout: bool = False, **popen_kw) -> None:
+        """Starts argv with stderr read line by line (merge_stdout: stdout joins it, for what QEMU prints there)."""
+        if merge_stdout:
+            self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **popen_kw)
+            self.proc.stderr = self.proc.stdout  # read through the one pipe
+        else:
+            self.proc = subprocess.Popen(argv, stderr=subprocess.PIPE, **popen_kw)
+        log.debug("started %s (pid %d)", " ".join(argv), self.proc.pid)
         self._stderr_thread = threading.Thread(target=self._drain_stderr, daemon=True)
         self._stderr_thread.start()
 
@@ -179,7 +188,7 @@ class FirmwareProcess:
                         return line[len(prefix):].strip()
                 left = deadline - time.monotonic()
                 if left <= 0 or (self.proc is not None and self.proc.poll() is not None
-                                 and not self._stderr_thread.is_alive()):
+                                 and not (self._stderr_thread is not None and self._stderr_thread.is_alive())):
                     raise FirmwareError(f"no '{prefix.strip()}' line from the firmware; stderr: "
                                         f"{''.join(self._stderr_lines)!r}")
                 self._stderr_cond.wait(min(left, 0.05))
@@ -290,12 +299,13 @@ class NativeFirmware(FirmwareProcess):
                  connect: bool = True) -> None:
         super().__init__()
         if link not in self.LINKS:
-            raise ValueError(f"link must be one of {self.LINKS}, not {link!r}")
+            raise FirmwareError(f"link must be one of {self.LINKS}, not {link!r}")
         if not connect and link not in ("pty", "tcp"):
-            raise ValueError("connect=False needs link='pty' or link='tcp'")
+            raise FirmwareError("connect=False needs link='pty' or link='tcp'")
         self.binary = Path(binary) if binary is not None else native_build_dir() / "mflc_fw"
         if not self.binary.exists():
-            raise FirmwareError(f"native firmware not built: {self.binary}")
+            raise FirmwareError(f"native firmware not built: {self.binary}; build it (tools/build.sh in a checkout) "
+                                "and give its path (native:PATH) or its directory ($MFLC_BUILD_NATIVE)")
         self.link = link
         pre = _taskset_prefix(_pin_from_env(pin_cpu))
         exe = [*pre, str(self.binary)]
@@ -303,6 +313,7 @@ class NativeFirmware(FirmwareProcess):
             if link == "pipe":
                 self._start([*exe, "--link", "stdio", *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             env=env)
+                assert self.proc is not None and self.proc.stdin is not None and self.proc.stdout is not None
                 self._keep = [self.proc.stdin, self.proc.stdout]
                 self._rfd, self._wfd = self.proc.stdout.fileno(), self.proc.stdin.fileno()
             elif link == "socketpair":
@@ -362,27 +373,38 @@ class QemuFirmware(FirmwareProcess):
     starts only then (wait=on), but bytes sent before it has enabled USART1 are dropped by QEMU, so wait
     for something from the firmware (a banner or a handshake reply) before relying on the link.
 
+    link="pty" puts USART1 on a pseudo-terminal (``pty_path``), left to another client (python-can's slcan).
+
     link="tcp" puts USART1 on a loopback TCP port instead (``nodelay=on``; ``url`` is
     ``socket://127.0.0.1:<port>``); with connect=False the helper does not connect, so another client
     (the host CLI, pyserial) can, and the guest starts when it does.
+
+    serial_index: which of the SoC's serial ports carries the link (QEMU hands the -serial options to
+    USART1, USART2, USART3, UART4, UART5, USART6 in that order): 0 for USART1 (the netduinoplus2 and generic
+    board files), 2 for a board whose link is USART3 (feather_f405). What the image writes to the ports
+    before it goes to files: ``serial_output(i)`` reads port i's.
     """
 
     def __init__(self, image: str | os.PathLike | None = None, icount: str | None = DEFAULT_ICOUNT,
                  machine: str = "netduinoplus2", extra_args: tuple[str, ...] = (), pin_cpu: int | None = None,
                  qemu: str | None = None, start_timeout: float = 10.0, link: str = "unix",
-                 connect: bool = True) -> None:
+                 connect: bool = True, serial_index: int = 0) -> None:
         super().__init__()
-        if link not in ("unix", "tcp"):
-            raise ValueError(f"link must be 'unix' or 'tcp', not {link!r}")
+        if link not in ("unix", "tcp", "pty"):
+            raise FirmwareError(f"link must be 'unix', 'tcp' or 'pty', not {link!r}")
         self.image = Path(image) if image is not None else stm32_build_dir() / "mflc_fw.elf"
         if not self.image.exists():
-            raise FirmwareError(f"STM32F405 image not built: {self.image}")
+            raise FirmwareError(f"STM32F405 image not built: {self.image}; build it (tools/build.sh in a checkout) "
+                                "and give its path (qemu:ELF) or its directory ($MFLC_BUILD_STM32)")
         exe = qemu or os.environ.get("MFLC_QEMU", "qemu-system-arm")
         if shutil.which(exe) is None:
-            raise FirmwareError(f"{exe} not found")
+            raise FirmwareError(f"{exe} not found: install QEMU (Debian: apt-get install qemu-system-arm) or set "
+                                "$MFLC_QEMU to its path")
         self._tmpdir = tempfile.TemporaryDirectory(prefix="mflc-qemu-")
         self.socket_path = os.path.join(self._tmpdir.name, "uart.sock")
-        if link == "tcp":
+        if link == "pty":
+            chardev = "pty,id=s0"
+        elif link == "tcp":
             self.tcp_port = _free_tcp_port()
             chardev = f"socket,id=s0,host=127.0.0.1,port={self.tcp_port},server=on,wait=on,nodelay=on"
             self.url = f"socket://127.0.0.1:{self.tcp_port}"
@@ -392,6 +414,8 @@ class QemuFirmware(FirmwareProcess):
         argv = [*_taskset_prefix(_pin_from_env(pin_cpu)), exe, "-M", machine, "-nographic", "-monitor", "none",
                 "-kernel", str(self.image),
                 "-chardev", chardev,
+                *[a for i in range(serial_index)
+                  for a in ("-serial", f"file:{os.path.join(self._tmpdir.name, f'serial{i}.out')}")],
                 "-serial", "chardev:s0",
                 "-semihosting-config", "enable=on,target=native"]
         if icount:
@@ -399,7 +423,16 @@ class QemuFirmware(FirmwareProcess):
         argv += list(extra_args)
         self.argv = argv
         try:
-            self._start(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+            # QEMU names the pty on stdout: with a pty link stdout joins the stderr that is read
+            if link == "pty":
+                self._start(argv, stdin=subprocess.DEVNULL, merge_stdout=True)
+            else:
+                self._start(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+            if link == "pty":
+                # "char device redirected to /dev/pts/N (label s0)"; the guest runs at once, the pty is the client's
+                line = self._wait_stderr_line_containing("char device redirected to", start_timeout)
+                self.pty_path = self.url = line.split("redirected to", 1)[1].split()[0]
+                return
             # QEMU prints "... QEMU waiting for connection on: ..." once its server socket listens
             self._wait_stderr_line_containing("waiting for connection", start_timeout)
             if not connect:
@@ -419,6 +452,16 @@ class QemuFirmware(FirmwareProcess):
             raise
 
 
+    def serial_output(self, index: int) -> bytes:
+        """What the guest wrote so far to serial port `index` (< serial_index) of this QEMU."""
+        path = os.path.join(self._tmpdir.name, f"serial{index}.out")
+        try:
+            with open(path, "rb") as f:
+                return f.read()
+        except FileNotFoundError:
+            return b""
+
+
 def main(argv: list[str] | None = None) -> int:
     """Start a firmware for an outside client and print where to connect:
 
@@ -429,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
     """
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m mflc.link.firmware_proc", description=main.__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m mflc.link.firmware_proc", description=(main.__doc__ or "").split("\n")[0])
     ap.add_argument("kind", choices=("native", "qemu"))
     ap.add_argument("--image", help="firmware binary (default build/native/mflc_fw or build/stm32/mflc_fw.elf)")
     ap.add_argument("--link", choices=("pty", "tcp"), default="tcp")

@@ -7,14 +7,27 @@
 #include "check.h"
 #include "crc32.h"
 #include "fake_port.h"
+#include "port.h"
 
 static app_t A;
 static mflc_msg_t got[512];
 static uint8_t got_v1[512];
 static size_t n_got;
 
+static bool use_can; /* the app's link is CAN frames (app_use_can): messages go and come as CAN frames */
+
 static void feed_msg(const mflc_msg_t *m)
 {
+    if (use_can) {
+        static mflc_can_tx_t tx;
+        static uint8_t tid;
+        mflc_can_frame_t cf;
+        CHECK(mflc_can_tx_begin(&tx, m, 1, ++tid) > 0);
+        while (mflc_can_tx_next(&tx, &cf)) {
+            app_feed_can(&A, &cf);
+        }
+        return;
+    }
     static uint8_t f[MFLC_FRAME_MAX_ENCODED];
     int n = mflc_frame_encode(m, f, sizeof f);
     CHECK(n > 0);
@@ -24,6 +37,12 @@ static void feed_msg(const mflc_msg_t *m)
 /* What the app answered since the last call. */
 static size_t replies(void)
 {
+    if (use_can) {
+        CHECK_EQ(fake_out_len, 0); /* nothing on the byte link */
+        memset(got_v1, 0, sizeof got_v1);
+        n_got = fake_can_take(got, sizeof got / sizeof got[0], 1);
+        return n_got;
+    }
     n_got = fake_take(got, got_v1, sizeof got / sizeof got[0]);
     return n_got;
 }
@@ -477,6 +496,140 @@ static void test_clock_bound_in_lockstep(void)
     CHECK(!failsafe_active(&A.fs));
 }
 
+/* The same application over CAN frames: handshake, a v1 peer, lockstep ticks answered once and repeated from the
+ * kept payload, a bad frame reported as on serial, telemetry's rx_errors. */
+static void test_can_link(void)
+{
+    use_can = true;
+    app_init(&A);
+    app_use_can(&A, 1);
+    fake_clear();
+    fake_can_clear();
+    hello(0x77u);
+    CHECK_EQ(replies(), 1);
+    CHECK(reply(MFLC_MSG_HELLO_ACK) != NULL && reply(MFLC_MSG_HELLO_ACK)->u.hello_ack.nonce == 0x77u && A.paired);
+    param_set(MFLC_PARAM_FAILSAFE_TICKS, 100000, 1);
+    param_set(MFLC_PARAM_TELEMETRY_TICKS, 0, 2);
+    mode(MFLC_MODE_LOCKSTEP, MFLC_POLICY_ROULETTE, 7, 3);
+    CHECK_EQ(replies(), 3);
+    for (uint16_t t = 1; t <= 4; t++) {
+        cart(t, 0, 31000, 1000, 3);
+        CHECK_EQ(replies(), 1);
+        CHECK(reply(MFLC_MSG_ACT_CART) != NULL && reply(MFLC_MSG_ACT_CART)->u.act_cart.tick == t);
+    }
+    uint32_t ticks = A.tick;
+    mflc_msg_t first = *reply(MFLC_MSG_ACT_CART);
+    cart(4, 0, 31000, 1000, 3); /* the same sensor frame again: answered from the kept payload, no tick */
+    CHECK_EQ(replies(), 1);
+    CHECK_EQ(A.tick, ticks);
+    CHECK(same(reply(MFLC_MSG_ACT_CART), &first));
+    /* an unknown identifier: dropped, counted, reported with ERROR(0); the next message decodes */
+    mflc_can_frame_t bad = {.id = (7u << 8) | (31u << 3) | 1u, .len = 1, .data = {0xC0}};
+    app_feed_can(&A, &bad);
+    CHECK_EQ(replies(), 1);
+    CHECK(reply(MFLC_MSG_ERROR) != NULL && reply(MFLC_MSG_ERROR)->u.error.msg_id == 0 &&
+          reply(MFLC_MSG_ERROR)->u.error.code == MFLC_ERROR_UNKNOWN_MSG);
+    CHECK_EQ(A.can.rx.unknown_id, 1);
+    cart(5, 0, 31000, 1000, 3);
+    CHECK_EQ(replies(), 1);
+    CHECK_EQ(A.tick, ticks + 1);
+    /* free-running (real time) over CAN as on serial: what a tick sends before its actuator frame waits and
+     * follows it, in its order */
+    A.deferring = true;
+    A.later_len = 0;
+    app_send_text(&A, MFLC_SEVERITY_INFO, APP_EVT_GUARD, "first");
+    app_send_text(&A, MFLC_SEVERITY_INFO, APP_EVT_OVERRUN, "second");
+    CHECK_EQ(replies(), 0);
+    app_send_act_cart(&A, 9, 0, 0, 0);
+    CHECK(!A.deferring);
+    CHECK_EQ(replies(), 3);
+    CHECK(got[0].id == MFLC_MSG_ACT_CART && got[0].u.act_cart.tick == 9);
+    CHECK(got[1].id == MFLC_MSG_TEXT && got[1].u.text.code == APP_EVT_GUARD);
+    CHECK(got[2].id == MFLC_MSG_TEXT && got[2].u.text.code == APP_EVT_OVERRUN);
+    /* more than `later` holds: the deferred ones go first, then the rest, all in order and none lost */
+    A.deferring = true;
+    A.later_len = 0;
+    for (uint16_t k = 0; k < 12; k++) {
+        app_send_text(&A, MFLC_SEVERITY_INFO, (uint16_t)(100u + k), "a longer text that fills the buffer");
+    }
+    app_send_act_cart(&A, 10, 0, 0, 0);
+    CHECK_EQ(replies(), 13);
+    uint16_t next = 100;
+    for (size_t i = 0; i < n_got; i++) {
+        if (got[i].id == MFLC_MSG_TEXT) {
+            CHECK_EQ(got[i].u.text.code, next);
+            next++;
+        }
+    }
+    CHECK_EQ(next, 112);
+    CHECK(got[12].id != MFLC_MSG_ACT_CART); /* the last texts were deferred behind the actuator frame */
+    /* a peer of protocol v1 over CAN (no v1 framing on CAN: its HELLO is the same transfer): ERROR(VERSION), then
+     * a HELLO_ACK naming this version, and the session ends as after any mismatching HELLO */
+    mflc_msg_t h = msg(MFLC_MSG_HELLO);
+    h.u.hello.protocol_version = 1;
+    h.u.hello.nonce = 5;
+    feed_msg(&h);
+    CHECK_EQ(replies(), 2);
+    CHECK(got[0].id == MFLC_MSG_ERROR && got[0].u.error.code == MFLC_ERROR_VERSION);
+    CHECK(got[1].id == MFLC_MSG_HELLO_ACK && got[1].u.hello_ack.protocol_version == MFLC_PROTOCOL_VERSION);
+    CHECK(!A.paired);
+    use_can = false;
+}
+
+/* The port's reset report goes out as TEXT(RESET) after every matching HELLO (a host that connects later still
+ * learns why the board restarted), never to a mismatched one; TELEMETRY carries the link's receive errors
+ * (saturated to 16 bits) and the reset cause. */
+static void test_reset_report_and_link_errors(void)
+{
+    static const char report[] = "watchdog (IWDG) #3";
+    fake_boot_text = report;
+    fake_reset_cause = PORT_RESET_WATCHDOG;
+    fake_link_overruns = 70000u;
+    fake_link_framing = 5u;
+    app_init(&A);
+    fake_clear();
+    hello(0x55u);
+    replies();
+    CHECK_EQ(n_got, 2);
+    CHECK_EQ(got[0].id, MFLC_MSG_HELLO_ACK);
+    CHECK_EQ(got[1].id, MFLC_MSG_TEXT);
+    CHECK_EQ(got[1].u.text.code, MFLC_EVENT_RESET);
+    CHECK_EQ(got[1].u.text.severity, MFLC_SEVERITY_CRITICAL);
+    CHECK_EQ(got[1].u.text.text_len, sizeof report - 1u);
+    CHECK(memcmp(got[1].u.text.text, report, sizeof report - 1u) == 0);
+    /* the same session's HELLO again: reported again */
+    hello(0x55u);
+    replies();
+    CHECK_EQ(count(MFLC_MSG_TEXT), 1);
+    /* a HELLO of another schema: refused, no report */
+    mflc_msg_t h = msg(MFLC_MSG_HELLO);
+    h.u.hello.protocol_version = MFLC_PROTOCOL_VERSION;
+    h.u.hello.schema_hash = MFLC_SCHEMA_HASH ^ 1u;
+    h.u.hello.nonce = 0x66u;
+    feed_msg(&h);
+    replies();
+    CHECK(reply(MFLC_MSG_HELLO_ACK) != NULL);
+    CHECK_EQ(count(MFLC_MSG_TEXT), 0);
+
+    hello(0x77u);
+    param_set(MFLC_PARAM_FAILSAFE_TICKS, 100000, 1);
+    param_set(MFLC_PARAM_TELEMETRY_TICKS, 1, 2);
+    mode(MFLC_MODE_LOCKSTEP, MFLC_POLICY_GREEDY, 1, 3);
+    replies();
+    cart(1, 0, 31000, 1000, 3);
+    replies();
+    const mflc_msg_t *t = reply(MFLC_MSG_TELEMETRY);
+    CHECK(t != NULL);
+    if (t != NULL) {
+        CHECK_EQ(t->u.telemetry.link_overruns, 0xFFFFu);
+        CHECK_EQ(t->u.telemetry.link_framing, 5u);
+        CHECK_EQ(t->u.telemetry.reset_cause, MFLC_RESET_CAUSE_WATCHDOG);
+    }
+    fake_boot_text = NULL;
+    fake_reset_cause = PORT_RESET_POWER_ON;
+    fake_link_overruns = fake_link_framing = 0u;
+}
+
 int main(void)
 {
     RUN_TEST(test_handshake_and_v1_peer);
@@ -486,5 +639,7 @@ int main(void)
     RUN_TEST(test_tables_and_updates);
     RUN_TEST(test_bad_frames_reported);
     RUN_TEST(test_clock_bound_in_lockstep);
+    RUN_TEST(test_can_link);
+    RUN_TEST(test_reset_report_and_link_errors);
     return CHECK_DONE();
 }
