@@ -102,6 +102,7 @@ def sweep_rows(runs: Path) -> list[str]:
     return lines
 
 
+
 def drone_rows(res: list[dict[str, Any]], out: Path) -> list[str]:
     """Chapter 3.3: per target, what the greedy episode after learning did (fig. 3.18's paths), beside the seed."""
     if not res:
@@ -137,9 +138,48 @@ def drone_rows(res: list[dict[str, Any]], out: Path) -> list[str]:
     return lines
 
 
+
+def robot_rows(res: list[dict[str, Any]], out: Path) -> list[str]:
+    """Chapter 4: the compound-function robot's final evaluation tour beside what the seed reports (fig. 4.12)."""
+    if not res:
+        return []
+    lines = ["## Chapter 4: compound function, the mobile robot (D3)", "",
+             "The seed (4.6.3, fig. 4.12a) reports that in the evaluation with the merging agent the robot \"was able "
+             "to successfully reach all the assigned goals while avoiding all the obstacles\", and (figs. 4.9, 4.11, "
+             "4.12b-c) that both agents' accumulated rewards grow over the episodes. Below, each run's last "
+             "evaluation tour (greedy, no learning) through the map's goals, with the pose from the external tracker "
+             "through the host's Kalman filter (docs/ASSUMPTIONS.md, \"D3\").", "",
+             "| run | episodes (goal / obstacle / evaluation) | goals reached | collisions | path [m] | min clearance [m] | "
+             "decisions by the goal / obstacle agent | tracker RMS raw / filtered [mm] | simulated | wall |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for s in res:
+        ph = s["phases"]
+        tour = s.get("final_tour", [])
+        trk = s.get("tracking") or {}
+        rms = (f"{1000 * trk['raw_rms_m']:.1f} / {1000 * trk['filtered_rms_m']:.1f}"
+               if trk.get("raw_rms_m") is not None else "n/a")
+        mc = s.get("min_clearance_m")
+        lines.append(f"| {s['experiment']} ({s['firmware']}, seed {s['seed']}) | {ph['goal']['trials']} / "
+                     f"{ph['obstacle']['trials']} / {ph['eval']['trials']} | {s['goals_reached']} of {s['goals']} | "
+                     f"{s['collisions']} | {s['path_length_m']:.1f} | {'n/a' if mc is None else f'{mc:.2f}'} | "
+                     f"{sum(t['goal_agent'] for t in tour)} / {sum(t['obstacle_agent'] for t in tour)} | {rms} | "
+                     f"{s['sim_time_s']:.0f} s | {s['wall_time_s']:.0f} s |")
+    lines.append("")
+    for s in res:
+        d = Path(s["_dir"])
+        lines += [f"### {s['experiment']} ({s['firmware']})", "",
+                  f"![goal training]({_rel(out, d, 'goal_training_paths.png')}) "
+                  f"![obstacle training]({_rel(out, d, 'obstacle_training_paths.png')}) "
+                  f"![evaluation path]({_rel(out, d, 'evaluation_path.png')})", "",
+                  f"![accumulated reward]({_rel(out, d, 'accumulated_reward.png')}) "
+                  f"![value change]({_rel(out, d, 'value_change.png')})", ""]
+    return lines
+
+
 def write_report(runs: Path, out: Path) -> Path:
     everything = collect(runs)
     lean = [s for s in everything if s.get("design") == "D2_LEAN"]
+    robot = [s for s in everything if s.get("design") == "D3"]
     drone = [s for s in everything if s.get("design") == "D2_DRONE"]
     res = [s for s in everything if s.get("design", "D1") == "D1"]
     lines = ["# Results against the seed", "", "## Chapter 2: substitute targets (D1)", "",
@@ -175,6 +215,7 @@ def write_report(runs: Path, out: Path) -> Path:
               "substitute-target controller is expected to differ.", ""]
     lines += lean_rows(lean, out)
     lines += drone_rows(drone, out)
+    lines += robot_rows(robot, out)
     lines += sweep_rows(runs)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
