@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from mflc.errors import LinkError
-from mflc.link.transport import Transport, open_transport
+from mflc.link.transport import Transport, open_transport, register_scheme
 
 #: the keys of one direction's faults (FaultSpec fields) and of both (seed, cut)
 DIRECTION_KEYS = ("corrupt", "burst", "burst_len", "bytedrop", "drop", "dup", "dup_ms", "delay", "delay_ms")
@@ -332,6 +332,9 @@ def open_faults(conn: str, **kw: Any) -> FaultTransport:
     faults = parse_faults(query)
     tap = bool(kw.pop("tap", False))
     return FaultTransport(open_transport(inner, **kw), faults, tap=tap)
+
+
+register_scheme("faults", open_faults)
 
 
 # ------------------------------------------------------------------------------------------- stand-alone proxy

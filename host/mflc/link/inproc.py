@@ -21,9 +21,9 @@ import time
 from pathlib import Path
 
 from mflc.errors import LinkError
-from mflc.link.transport import Transport
+from mflc.link.transport import Transport, register_scheme
 
-__all__ = ["InprocTransport", "default_library"]
+__all__ = ["InprocTransport", "default_library", "open_inproc"]
 
 LIB_NAME = "libmflc_fw_inproc.so"
 TICK_S = 0.01
@@ -120,3 +120,11 @@ class InprocTransport(Transport):
         if self._h is not None:
             self._lib.mflc_inproc_free(self._h)
             self._h = None
+
+
+def open_inproc(conn: str, **_kw: object) -> InprocTransport:
+    """The transport of ``inproc`` / ``inproc:LIBRARY`` (mflc.link.transport.open_transport calls it)."""
+    return InprocTransport(conn.split(":", 1)[1] if ":" in conn else None)
+
+
+register_scheme("inproc", open_inproc)

@@ -23,12 +23,23 @@ import os
 import select
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
 from mflc.errors import LinkError
 from mflc.protocol.can import CanReassembler, encode_can
 from mflc.protocol.messages import Message
+
+
+#: transports of the link layer's other modules, by connection-string scheme ("faults", "inproc"); each module
+#: registers its opener when it is imported (mflc/link/__init__.py imports them), so this module imports none of them
+_SCHEMES: dict[str, Callable[..., Transport]] = {}
+
+
+def register_scheme(scheme: str, opener: Callable[..., Transport]) -> None:
+    """Lets ``open_transport`` open ``SCHEME`` and ``SCHEME:...`` with ``opener(conn, **kw)``."""
+    _SCHEMES[scheme] = opener
 
 
 class Transport(ABC):
@@ -357,10 +368,9 @@ def open_transport(conn: str, **kw: Any) -> Transport:
             return ProcessTransport(NativeFirmware(binary=path, pin_cpu=kw.get("pin_cpu")))
         except (FirmwareError, OSError) as e:
             raise LinkError(f"cannot start the native firmware: {e}") from e
-    if conn == "inproc" or conn.startswith("inproc:"):
-        from mflc.link.inproc import InprocTransport
-
-        return InprocTransport(conn.split(":", 1)[1] if ":" in conn else None)
+    scheme = conn.split(":", 1)[0]
+    if scheme in _SCHEMES:
+        return _SCHEMES[scheme](conn, **kw)
     if conn == "qemu" or conn.startswith("qemu:"):
         from mflc.link.firmware_proc import FirmwareError, QemuFirmware
 
@@ -371,10 +381,6 @@ def open_transport(conn: str, **kw: Any) -> Transport:
             return ProcessTransport(QemuFirmware(image=path, pin_cpu=kw.get("pin_cpu"), icount=kw.get("icount")))
         except (FirmwareError, OSError) as e:
             raise LinkError(f"cannot start the QEMU firmware image: {e}") from e
-    if conn.startswith("faults:"):
-        from mflc.link.faults import open_faults
-
-        return open_faults(conn, **kw)
     if conn.startswith("can:"):
         return open_can(conn, **kw)
     if conn.startswith("serial:"):
