@@ -59,7 +59,7 @@ class SensorModel:
         self._fifo: deque[np.ndarray] = deque(maxlen=self._max_latency + 1)
         self.np_random: np.random.Generator = np.random.default_rng(seed)
 
-    def reset(self, *, seed: int | None = None) -> None:
+    def reset(self, *, seed: int | Sequence[int] | None = None) -> None:
         """Empty the latency FIFO; reseed when ``seed`` is given."""
         self._fifo.clear()
         if seed is not None:

@@ -90,7 +90,7 @@ class ExternalTracker:
         self.time_s = 0.0
         self._next_frame_s = 0.0
 
-    def _frame(self, pose: Sequence[float]) -> np.ndarray | None:
+    def _frame(self, pose: Sequence[float] | np.ndarray) -> np.ndarray | None:
         p = self.params
         drop, nx, ny, nh = self.rng.random(), *self.rng.normal(0.0, 1.0, 3)
         self.frames += 1
@@ -100,7 +100,7 @@ class ExternalTracker:
         return np.array([pose[0] + p.position_std_m * nx, pose[1] + p.position_std_m * ny,
                          wrap_angle(float(pose[2]) + p.heading_std_rad * nh)])
 
-    def poll(self, pose: Sequence[float]) -> np.ndarray | None:
+    def poll(self, pose: Sequence[float] | np.ndarray) -> np.ndarray | None:
         """Called once per control tick with the true pose at the tick's start: takes a frame when one is due and
         returns the newest frame whose delivery time has come (None: nothing arrived this tick)."""
         eps = 1e-9

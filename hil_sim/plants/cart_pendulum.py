@@ -54,7 +54,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -228,6 +228,7 @@ class CartPendulum:
         compare eq. 2.11. ``input="voltage"``: u = motor voltage, V (back-EMF then appears in A);
         use this one to design controllers for the firmware, which outputs volts.
         """
+        f: Callable[[np.ndarray, float], np.ndarray]
         if input == "force":
             f = self.derivatives_force
         elif input == "voltage":

@@ -181,17 +181,17 @@ class FieldMap:
 # ---------------------------------------------------------------------- geometry helpers
 
 
-def distance_to(pose: Sequence[float], point: Sequence[float]) -> float:
+def distance_to(pose: Sequence[float] | np.ndarray, point: Sequence[float]) -> float:
     """Euclidean distance from the pose's position to a point, m."""
     return math.hypot(point[0] - pose[0], point[1] - pose[1])
 
 
-def bearing_to(pose: Sequence[float], point: Sequence[float]) -> float:
+def bearing_to(pose: Sequence[float] | np.ndarray, point: Sequence[float]) -> float:
     """Signed bearing of ``point`` relative to the heading, rad in (-pi, pi]; positive = to the left."""
     return wrap_angle(math.atan2(point[1] - pose[1], point[0] - pose[0]) - pose[2])
 
 
-def goal_offset(pose: Sequence[float], goal: Sequence[float], *, frame: str = "world") -> tuple[float, float]:
+def goal_offset(pose: Sequence[float] | np.ndarray, goal: Sequence[float], *, frame: str = "world") -> tuple[float, float]:
     """Goal minus position, m: ``(dX, dY)`` in the world frame, or ``(forward, left)`` with ``frame="robot"``."""
     dx, dy = goal[0] - pose[0], goal[1] - pose[1]
     if frame == "world":
@@ -209,10 +209,10 @@ class ObstacleInfo(NamedTuple):
     bearing_rad: float  # signed bearing of the obstacle centre relative to the heading
     dx_m: float  # obstacle centre minus robot position, world frame
     dy_m: float
-    index: int | None  # index in field.obstacles, None when there are none
+    index: int | None  # type: ignore[assignment]  # shadows tuple.index (public name); in field.obstacles, None if none
 
 
-def nearest_obstacle(pose: Sequence[float], field_map: FieldMap, body_radius_m: float = 0.19) -> ObstacleInfo:
+def nearest_obstacle(pose: Sequence[float] | np.ndarray, field_map: FieldMap, body_radius_m: float = 0.19) -> ObstacleInfo:
     """The obstacle with the smallest clearance from the robot body; ``inf`` clearance if none."""
     best = ObstacleInfo(math.inf, 0.0, math.inf, math.inf, None)
     for i, o in enumerate(field_map.obstacles):
@@ -279,7 +279,7 @@ class KinectTracker:
         if seed is not None:
             self.np_random = np.random.default_rng(seed)
 
-    def measure(self, pose: Sequence[float]) -> np.ndarray | None:
+    def measure(self, pose: Sequence[float] | np.ndarray) -> np.ndarray | None:
         """Noisy ``[x, y, heading]`` (heading wrapped) or ``None`` on a dropout."""
         p = self.params
         # draw the same number of variates per call so dropouts do not shift later noise

@@ -98,7 +98,7 @@ class PoseFilter:
         self.started = False
         self.updates = 0
 
-    def reset(self, pose: Sequence[float]) -> None:
+    def reset(self, pose: Sequence[float] | np.ndarray) -> None:
         """Starts at ``pose`` at rest, with the measurement's uncertainty."""
         p = self.params
         self.kf.x = np.array([pose[0], 0.0, pose[1], 0.0, wrap(float(pose[2])), 0.0]).reshape(6, 1)
@@ -106,7 +106,7 @@ class PoseFilter:
         self.started = True
         self.updates = 0
 
-    def step(self, fix: Sequence[float] | None) -> np.ndarray:
+    def step(self, fix: Sequence[float] | np.ndarray | None) -> np.ndarray:
         """One control tick: predict, then update with ``fix`` (``[x, y, heading]``) if one arrived. Returns the
         pose to send: the estimate predicted forward by the tracker's latency, heading wrapped."""
         if not self.started:
