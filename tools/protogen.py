@@ -491,7 +491,7 @@ def gen_python(proto: dict, enums: dict, msgs: list[Message], shash: int) -> str
     w = o.append
     w(f'"""Message classes and payload codec of protocol v{proto["version"]}.\n\n{STAMP}\n"""')
     w("\nfrom __future__ import annotations\n")
-    w("import enum\nimport math\nimport struct\nfrom collections.abc import Sequence\nfrom dataclasses import dataclass, field\n"
+    w("import enum\nimport math\nimport struct\nfrom collections.abc import Iterable, Sequence\nfrom dataclasses import dataclass, field\n"
       "from typing import ClassVar, NamedTuple\n")
     w("from mflc.errors import DecodeError, EncodeError\n")
     w(f"PROTOCOL_VERSION = {proto['version']}")
@@ -705,7 +705,7 @@ def _py_scales(w, m: Message) -> None:  # noqa: ANN001
         if f.var:
             continue
         if f.scale:
-            a = f"{f.name}: {'Sequence[float]' if f.count else 'float'}"
+            a = f"{f.name}: {'Iterable[float]' if f.count else 'float'}"  # iterated once: a tuple, a list, an ndarray
             if seen_default:
                 a += " = " + (repr(tuple([0.0] * f.count)) if f.count else "0.0")
         else:

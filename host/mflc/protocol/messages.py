@@ -8,7 +8,7 @@ from __future__ import annotations
 import enum
 import math
 import struct
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import ClassVar, NamedTuple
 
@@ -552,12 +552,12 @@ class HilDroneMsg(Message):
         return tuple(v * 0.0001 for v in self.att)
 
     @classmethod
-    def from_si(cls, tick: int = 0, pos: Sequence[float] = (0.0, 0.0, 0.0), vel: Sequence[float] = (0.0, 0.0, 0.0), att: Sequence[float] = (0.0, 0.0, 0.0), seq: int = 0) -> HilDroneMsg:
+    def from_si(cls, tick: int = 0, pos: Iterable[float] = (0.0, 0.0, 0.0), vel: Iterable[float] = (0.0, 0.0, 0.0), att: Iterable[float] = (0.0, 0.0, 0.0), seq: int = 0) -> HilDroneMsg:
         """The message from SI values (scaled fields: nearest count, saturated to the field's range; NaN raises EncodeError)."""
         return cls(tick, tuple(_saturate(v * 1000.0, -32768, 32767, "HIL_DRONE.pos") for v in pos), tuple(_saturate(v * 1000.0, -32768, 32767, "HIL_DRONE.vel") for v in vel), tuple(_saturate(v * 10000.0, -32768, 32767, "HIL_DRONE.att") for v in att), seq)
 
     @classmethod
-    def encode_si(cls, tick: int = 0, pos: Sequence[float] = (0.0, 0.0, 0.0), vel: Sequence[float] = (0.0, 0.0, 0.0), att: Sequence[float] = (0.0, 0.0, 0.0), seq: int = 0) -> bytes:
+    def encode_si(cls, tick: int = 0, pos: Iterable[float] = (0.0, 0.0, 0.0), vel: Iterable[float] = (0.0, 0.0, 0.0), att: Iterable[float] = (0.0, 0.0, 0.0), seq: int = 0) -> bytes:
         """The payload of from_si(...) without building the message (for per-tick hot paths)."""
         try:
             return cls._FMT.pack(tick, *tuple(_saturate(v * 1000.0, -32768, 32767, "HIL_DRONE.pos") for v in pos), *tuple(_saturate(v * 1000.0, -32768, 32767, "HIL_DRONE.vel") for v in vel), *tuple(_saturate(v * 10000.0, -32768, 32767, "HIL_DRONE.att") for v in att), seq)
@@ -859,7 +859,7 @@ class ActDroneMsg(Message):
         return self.thrust * 1.52587890625e-05
 
     @classmethod
-    def from_si(cls, tick: int = 0, att: Sequence[float] = (0.0, 0.0, 0.0), thrust: float = 0.0, flags: int = 0, exp_seq: int = 0) -> ActDroneMsg:
+    def from_si(cls, tick: int = 0, att: Iterable[float] = (0.0, 0.0, 0.0), thrust: float = 0.0, flags: int = 0, exp_seq: int = 0) -> ActDroneMsg:
         """The message from SI values (scaled fields: nearest count, saturated to the field's range; NaN raises EncodeError)."""
         try:
             q_thrust = round(thrust * 65536.0)
@@ -870,7 +870,7 @@ class ActDroneMsg(Message):
         return cls(tick, tuple(_saturate(v * 10000.0, -32768, 32767, "ACT_DRONE.att") for v in att), q_thrust, flags, exp_seq)
 
     @classmethod
-    def encode_si(cls, tick: int = 0, att: Sequence[float] = (0.0, 0.0, 0.0), thrust: float = 0.0, flags: int = 0, exp_seq: int = 0) -> bytes:
+    def encode_si(cls, tick: int = 0, att: Iterable[float] = (0.0, 0.0, 0.0), thrust: float = 0.0, flags: int = 0, exp_seq: int = 0) -> bytes:
         """The payload of from_si(...) without building the message (for per-tick hot paths)."""
         try:
             q_thrust = round(thrust * 65536.0)
@@ -1502,12 +1502,12 @@ class EpisodeMsg(Message):
         return tuple(v * 0.001 for v in self.target)
 
     @classmethod
-    def from_si(cls, command: int = 0, episode: int = 0, target: Sequence[float] = (0.0, 0.0), seq: int = 0) -> EpisodeMsg:
+    def from_si(cls, command: int = 0, episode: int = 0, target: Iterable[float] = (0.0, 0.0), seq: int = 0) -> EpisodeMsg:
         """The message from SI values (scaled fields: nearest count, saturated to the field's range; NaN raises EncodeError)."""
         return cls(command, episode, tuple(_saturate(v * 1000.0, -32768, 32767, "EPISODE.target") for v in target), seq)
 
     @classmethod
-    def encode_si(cls, command: int = 0, episode: int = 0, target: Sequence[float] = (0.0, 0.0), seq: int = 0) -> bytes:
+    def encode_si(cls, command: int = 0, episode: int = 0, target: Iterable[float] = (0.0, 0.0), seq: int = 0) -> bytes:
         """The payload of from_si(...) without building the message (for per-tick hot paths)."""
         try:
             return cls._FMT.pack(command, episode, *tuple(_saturate(v * 1000.0, -32768, 32767, "EPISODE.target") for v in target), seq)
