@@ -78,14 +78,14 @@ def cmd_cart(args: argparse.Namespace) -> dict:
         if args.realtime:
             stats = bridge.run_realtime(args.seconds, policy=policy, epsilon=args.epsilon, seed=args.seed,
                                         callback=lambda _t, act: note(float(bridge.obs[0]), float(bridge.obs[2]),
-                                                                      None if act is None else act.section))
+                                                                      None if act is None else act.section))  # type: ignore[attr-defined]  # ACT_CART
             summary["link"] = stats.as_dict()
         else:
             fw.set_mode(M.Mode.LOCKSTEP, policy, epsilon=args.epsilon, seed=args.seed)
-            stats = bridge.run_lockstep(n, lambda r: note(float(r.obs[0]), float(r.obs[2]), r.act.section))
-            summary["link"] = {"ticks": stats.ticks, "wall_s": round(stats.wall_s, 3),
-                               "steps_per_s": round(stats.steps_per_s), "experiences": stats.experiences,
-                               "failsafe_ticks": stats.failsafe_ticks, "texts": stats.texts}
+            ls = bridge.run_lockstep(n, lambda r: note(float(r.obs[0]), float(r.obs[2]), r.act.section))
+            summary["link"] = {"ticks": ls.ticks, "wall_s": round(ls.wall_s, 3),
+                               "steps_per_s": round(ls.steps_per_s), "experiences": ls.experiences,
+                               "failsafe_ticks": ls.failsafe_ticks, "texts": ls.texts}
             fw.set_mode(M.Mode.IDLE)
     summary["sim_s"] = round(bridge.ticks_run * 0.01, 2)
     summary["terminated"] = bool(bridge.terminated)
@@ -147,17 +147,17 @@ def cmd_drone(args: argparse.Namespace) -> dict:
                 seen: set[int] = set()
 
                 def rt(_tick: int, act) -> None:
-                    pos = bridge.pose.position_ned if builtin else bridge._state["pos"]
+                    pos = bridge._state_ned()[0]  # the built-in vehicle's pose, else the SITL's LOCAL_POSITION_NED
                     if act is not None and act.tick in seen:
                         act = None
                     elif act is not None:
                         seen.add(act.tick)
                     note(pos, act)
 
-                st = bridge.run_realtime(args.seconds, policy=policy, epsilon=args.epsilon, seed=args.seed,
-                                         callback=rt, restore_mode=M.Mode.IDLE)
-                summary["link"] = st.as_dict()
-            pos = bridge.pose.position_ned if builtin else bridge._state["pos"]
+                rst = bridge.run_realtime(args.seconds, policy=policy, epsilon=args.epsilon, seed=args.seed,
+                                          callback=rt, restore_mode=M.Mode.IDLE)
+                summary["link"] = rst.as_dict()
+            pos = bridge._state_ned()[0]
             bridge.close()
     finally:
         if vehicle is not None:

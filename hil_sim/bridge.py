@@ -39,11 +39,11 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from mflc.errors import ConfigError, LinkTimeoutError
+from mflc.errors import ConfigError, LinkError, LinkTimeoutError
 from mflc.link.client import FirmwareClient
 from mflc.protocol import messages as M
 from mflc.rig import Tick
@@ -53,6 +53,9 @@ from .plants.cart_pendulum import CartPendulum, wrap_angle
 from .plants.robot import FieldMap, MobileRobot, bearing_to, distance_to, nearest_obstacle
 from .sensors import SensorModel
 from .tracker import ExternalTracker
+
+if TYPE_CHECKING:
+    from .mavlink_vehicle import MavlinkVehicle
 
 __all__ = [
     "CartBridge",
@@ -120,7 +123,7 @@ class RealtimeStats:
         return dict(self.__dict__)
 
 
-def _pct(values: Sequence[float], q: float) -> float:
+def _pct(values: Sequence[float] | np.ndarray, q: float) -> float:
     return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else math.nan
 
 
@@ -433,7 +436,7 @@ class TrackingErrors:
     raw_sq_m2: float = 0.0
     filtered_sq_m2: float = 0.0
 
-    def add(self, true_pose: Sequence[float], raw: Sequence[float], filtered: Sequence[float]) -> None:
+    def add(self, true_pose: Sequence[float] | np.ndarray, raw: Sequence[float] | np.ndarray, filtered: Sequence[float] | np.ndarray) -> None:
         self.n += 1
         self.raw_sq_m2 += (raw[0] - true_pose[0]) ** 2 + (raw[1] - true_pose[1]) ** 2
         self.filtered_sq_m2 += (filtered[0] - true_pose[0]) ** 2 + (filtered[1] - true_pose[1]) ** 2
@@ -554,8 +557,8 @@ class RobotBridge(_Bridge):
 
     def hil_frame(self) -> M.HilRobotMsg:
         """The sensor frame for this tick, from the tracked pose."""
-        pose = self.sensors.apply(self.tracked) if self.sensors is not None else self.tracked
-        pose = (float(pose[0]), float(pose[1]), wrap_angle(float(pose[2])))
+        seen = self.sensors.apply(self.tracked) if self.sensors is not None else self.tracked
+        pose = (float(seen[0]), float(seen[1]), wrap_angle(float(seen[2])))
         ob = nearest_obstacle(pose, self.plant.field, self.plant.params.body_radius_m)
         flags = (_ROBOT_DONE if self.command is None else 0) | (_ROBOT_COLLISION if self.collision else 0)
         # no obstacle (or one beyond the frame's range): as far as the frame can say
@@ -757,7 +760,7 @@ class DroneBridge(_Bridge):
                 self.conn.mav.command_long_send(*self.target, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid,
                                                 int(TICK_S * 1e6), 0, 0, 0, 0, 0)
             self._state = {"pos": (0.0, 0.0, 0.0), "vel": (0.0, 0.0, 0.0), "att": (0.0, 0.0, 0.0)}
-            self._have = set()
+            self._have: set[int] = set()
         else:
             self.vehicle = vehicle
             self.conn = None
@@ -772,8 +775,10 @@ class DroneBridge(_Bridge):
     def _send(self, msg: Any) -> None:
         if self.conn is not None:
             self.conn.mav.send(msg)
-        else:
+        elif self.vehicle is not None:
             self.vehicle.handle_message(self._through_wire(msg))
+        else:  # __init__ sets one of them
+            raise LinkError("drone bridge: neither a MAVLink connection nor a built-in vehicle to send to")
 
     def attitude_target(self, act: M.ActDroneMsg | None) -> Any:
         """The SET_ATTITUDE_TARGET message for an actuator frame (None: level, current yaw, hold the altitude)."""
@@ -846,6 +851,8 @@ class DroneBridge(_Bridge):
     def _state_ned(self) -> tuple[Sequence[float], Sequence[float], Sequence[float]]:
         if self.vehicle is not None:
             p = self.pose
+            if p is None:  # __init__ and every step set it with a built-in vehicle
+                raise LinkError("drone bridge: no pose of the built-in vehicle yet")
             return p.position_ned, p.velocity_ned, p.attitude
         return self._state["pos"], self._state["vel"], self._state["att"]
 
@@ -915,6 +922,7 @@ class DroneRig(DroneBridge):
     """
 
     kind = "drone"
+    vehicle: MavlinkVehicle  # always the built-in vehicle (DroneBridge's is None for an external SITL)
 
     def __init__(self, vehicle: Any, fw: FirmwareClient, *, obstacles: Sequence[Sequence[float]] = (),
                  bounds_m: float = 10.0, body_radius_m: float = 0.265, transport: str = "inproc",

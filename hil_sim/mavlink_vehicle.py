@@ -34,6 +34,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 # MAVLink 2 without touching the process environment (MAVLINK20): every link has its own v2 codec below and
 # uses the mavfile only for bytes
 from pymavlink import mavutil  # transport: udpin/udpout/tcp/serial URLs
@@ -282,7 +284,7 @@ class MavlinkVehicle:
         self._stop = threading.Event()
         self._sp_time = -math.inf  # sim time of the last offboard set point
         self._sp: dict[str, Any] = {}
-        self._hold_target = self.plant.position
+        self._hold_target: Sequence[float] | np.ndarray = self.plant.position
         self._hold_yaw = self.plant.yaw
         self._alt_sp = self.plant.altitude_m
         self._takeoff_alt = 0.0
@@ -305,9 +307,10 @@ class MavlinkVehicle:
         """Ground truth for the HIL bridge (thread-safe)."""
         with self._lock:
             p = self.plant
+            rates = p.body_rates
             return VehiclePose(
                 time_s=self._clock, position_ned=(p.x, p.y, p.z), velocity_ned=(p.vx, p.vy, p.vz),
-                attitude=(p.roll, p.pitch, p.yaw), body_rates=tuple(float(v) for v in p.body_rates),
+                attitude=(p.roll, p.pitch, p.yaw), body_rates=(float(rates[0]), float(rates[1]), float(rates[2])),
                 altitude_m=p.altitude_m, armed=self.armed, mode=self.mode.name,
                 landed_state=self._landed_state(), on_ground=p.on_ground,
                 collision=bool(self.last_info.get("collision", False)),
@@ -575,7 +578,7 @@ class MavlinkVehicle:
             return self._position_action(self._hold_target[:2], alt, yaw)
         return self._position_action(self._hold_target[:2], self._alt_sp, self._hold_yaw)
 
-    def _position_action(self, xy: Sequence[float], alt: float, yaw: float,
+    def _position_action(self, xy: Sequence[float] | np.ndarray, alt: float, yaw: float,
                          vel_ff: Sequence[float] | None = None) -> dict[str, Any]:
         p = self.plant
         kp = self._param("MPC_XY_P")
