@@ -237,7 +237,7 @@ class FirmwareClient:
             if self._msg_based:
                 self.t.send_msg(f)  # type: ignore[attr-defined]
             else:
-                out += f  # type: ignore[operator]
+                out += f  # type: ignore[arg-type]  # a byte link's pending frames are bytes
         self.stats.retransmits += n
         if n:
             log.debug("resending %d unanswered request(s)", n)
@@ -245,7 +245,7 @@ class FirmwareClient:
             if self._msg_based:
                 self.t.send_msg(extra)  # type: ignore[attr-defined]
             else:
-                out += extra  # type: ignore[operator]
+                out += extra  # type: ignore[arg-type]  # bytes on a byte link
         if out:
             self.t.write(bytes(out))
         self._bad = False
@@ -437,7 +437,8 @@ class FirmwareClient:
 
     def drain(self, types: type[M.Message] | tuple[type[M.Message], ...]) -> list[M.Message]:
         """Removes and returns every queued message of `types` (no waiting)."""
-        out, rest = [], deque()
+        out: list[M.Message] = []
+        rest: deque[M.Message] = deque()
         for m in self._queue:
             (out if isinstance(m, types) else rest).append(m)
         self._queue = rest
@@ -695,7 +696,7 @@ class FirmwareClient:
         Returns the final TABLE_STATUS; raises FirmwareRefused (e.g. NOSPACE beyond the slot's capacity).
         """
         stride = (4 + 2 * n_actions + 3) & ~3
-        image = bytearray()
+        image: bytearray | bytes = bytearray()
         for s in sorted(rows):
             q = np.asarray(list(rows[s]), dtype="<i2")
             if not 0 <= s < n_states or q.shape != (n_actions,):
@@ -781,7 +782,7 @@ class FirmwareClient:
         if self._msg_based:
             self.t.send_msg(msg)  # type: ignore[attr-defined]
         else:
-            self._out += again  # type: ignore[operator]
+            self._out += again  # type: ignore[arg-type]  # encode_frame's bytes on a byte link
             if self.redundant:
                 again += again  # type: ignore[operator]
                 self._out.extend(bytes(self._out))

@@ -454,6 +454,8 @@ class QemuFirmware(FirmwareProcess):
 
     def serial_output(self, index: int) -> bytes:
         """What the guest wrote so far to serial port `index` (< serial_index) of this QEMU."""
+        if self._tmpdir is None:
+            raise FirmwareError("serial_output: this QEMU was closed (its serial files are gone); read them before close()")
         path = os.path.join(self._tmpdir.name, f"serial{index}.out")
         try:
             with open(path, "rb") as f:

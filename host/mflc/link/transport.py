@@ -23,12 +23,15 @@ import os
 import select
 import time
 from abc import ABC, abstractmethod
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit
 
 from mflc.errors import LinkError
 from mflc.protocol.can import CanReassembler, encode_can
 from mflc.protocol.messages import Message
+
+if TYPE_CHECKING:
+    from mflc.link.firmware_proc import FirmwareProcess
 
 
 class Transport(ABC):
@@ -307,7 +310,7 @@ def open_can(conn: str, **kw: Any) -> CanTransport:
     log = opts.pop("log", None)
     if not isinstance(node, int):
         raise LinkError(f"CAN node must be a number 1..7, not {node!r}")
-    proc = None
+    proc: FirmwareProcess | None = None
     if iface == "slcan" and channel in ("native", "qemu"):
         # the firmware to start: ?binary=PATH (native) / ?image=ELF (qemu), else the default builds
         kw = {**kw, "binary": opts.pop("binary", kw.get("binary")), "image": opts.pop("image", kw.get("image"))}
@@ -323,6 +326,9 @@ def open_can(conn: str, **kw: Any) -> CanTransport:
                                     pin_cpu=kw.get("pin_cpu"), icount=kw.get("icount"))
         except (FirmwareError, OSError) as e:
             raise LinkError(f"cannot start the {channel} firmware for SLCAN: {e}") from e
+        if proc.url is None:  # connect=False on a pty always sets it
+            proc.close()
+            raise LinkError(f"the {channel} firmware for SLCAN did not report its pty")
         channel = proc.url
         opts.setdefault("sleep_after_open", 0)  # a pty is ready at once (USB adaptors may need python-can's 2 s)
     if iface == "slcan":
