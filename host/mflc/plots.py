@@ -7,7 +7,7 @@ operations' pendulum angle and cart trajectory (fig. 3.12, 3.13). Figures are dr
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -280,7 +280,7 @@ def robot_q_change(trials: Sequence[dict[str, Any]], path: Path, title: str) -> 
     return path
 
 
-def drone_paths(traces: dict[int, Sequence[Sequence[float]]], targets: Sequence[Sequence[float]],
+def drone_paths(traces: Mapping[int, Sequence[Sequence[float]]], targets: Sequence[Sequence[float]],
                 obstacles: Sequence[Sequence[float]], start: Sequence[float], bounds_m: float, capture_m: float,
                 path: Path, title: str) -> Path:
     """The greedy paths to every target around the obstacles on one map (fig. 3.18). Axes: east (y) to the

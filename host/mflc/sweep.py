@@ -362,7 +362,7 @@ def _sweep(ray: Any, tasks: list[SweepTask], experiments: Sequence[str], seeds: 
             return sum(n - 1 for n in self.attempts.values())
 
     remote_task = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=True)(run_task)
-    prog = Progress.remote()
+    prog = Progress.remote()  # type: ignore[attr-defined]  # @ray.remote made it an actor class; mypy skips class decorators
     t0 = time.perf_counter()
     pending = {remote_task.remote(t, runner, prog): t for t in tasks}
     total = _total_trials(tasks, open_design)
@@ -417,7 +417,10 @@ def _total_trials(tasks: Sequence[SweepTask], open_design: Callable[..., Any]) -
     total = 0
     for t in tasks:
         n = open_design(t.experiment, t.seed, t.overrides).total_trials()
-        if n is None and t.trials is None:
-            return None  # a time-based schedule: the number of trials is known only at its end
-        total += t.trials if n is None else (n if t.trials is None else min(n, t.trials))
+        if n is None:
+            if t.trials is None:
+                return None  # a time-based schedule: the number of trials is known only at its end
+            total += t.trials
+        else:
+            total += n if t.trials is None else min(n, t.trials)
     return total

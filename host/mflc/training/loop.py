@@ -226,7 +226,7 @@ class Trainer:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
         with open(tmp, "wb") as f:
-            np.savez(f, progress=json.dumps(asdict(self.prog)), **self.design.knowledge())
+            np.savez(f, progress=json.dumps(asdict(self.prog)), **self.design.knowledge())  # type: ignore[arg-type]  # array names, never allow_pickle
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
