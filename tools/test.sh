@@ -16,6 +16,9 @@ bash tools/build.sh
 echo "== lint (ruff check on host/ and hil_sim/)"
 .venv/bin/ruff check
 
+echo "== types (mypy on host/ and hil_sim/)"
+.venv/bin/mypy
+
 echo "== generated files"
 $py tools/protogen.py --check
 $py tools/gen_vectors.py --check
