@@ -29,7 +29,7 @@ static int d2d_configure(app_t *a)
     d->axes[4] = (disc_axis_t){P(D2D_A_MIN), P(D2D_A_MAX), P(D2D_A_STEP)};
     uint32_t ns, na, h;
     if ((rc = disc_state_count(d->axes, 4, &ns)) < 0 || (rc = disc_axis_bins(&d->axes[4], &na)) < 0 ||
-        (rc = disc_hash(d->axes, 4, &d->axes[4], 1, &h)) < 0) {
+        (rc = disc_hash_ordered(d->axes, 4, &d->axes[4], 1, DISC_ORDER_CENTRE_OUT, &h)) < 0) {
         return rc;
     }
     for (unsigned t = 0; t < 3u; t++) {
@@ -192,7 +192,7 @@ static void d2d_tick(app_t *a, bool running)
                 ok = ok && rows[t] != NULL;
             }
             if (!ok || d2_drone_decide(&d->ctrl, &a->policy, rows, a->n_actions[0], &d->axes[4], act) < 0) {
-                act[0] = act[1] = act[2] = a->n_actions[0] / 2u; /* level */
+                act[0] = act[1] = act[2] = 0u; /* level: action 0 in centre-out order */
                 d2_drone_set_targets(&d->ctrl, 0, 0, 0);
             }
             att = d->ctrl.learned; /* the deciding tick flies the new angles */

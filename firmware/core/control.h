@@ -353,8 +353,9 @@ void d2_drone_reset(d2_drone_t *c);
 
 /* The decision of seed 3.3: one action per knowledge (rows[0] = Q_roll, rows[1] = Q_pitch, rows[2] = Q_yaw,
  * each the row of the current state), selected with the policy in that order (so the PRNG draws are
- * roll, pitch, yaw), mapped to angles on angle_axis (theta_T = -0.25 + 0.05 i) and applied with
- * d2_drone_set_targets(). actions_out (3 entries) may be NULL. */
+ * roll, pitch, yaw), mapped to angles on angle_axis in centre-out order (disc_centre_out_bin: action 0 is
+ * theta_T = 0, then -0.05, +0.05, -0.1, ...) and applied with d2_drone_set_targets(). actions_out (3 entries)
+ * may be NULL. */
 MFLC_WARN_UNUSED int d2_drone_decide(d2_drone_t *c, policy_t *p, const int16_t *const rows[3], uint32_t n_actions,
                                      const disc_axis_t *angle_axis, uint32_t *actions_out);
 

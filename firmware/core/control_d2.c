@@ -171,7 +171,8 @@ void d2_drone_set_targets(d2_drone_t *c, q16_t roll, q16_t pitch, q16_t yaw)
     c->learned.yaw = q16_clamp(yaw, q16_neg(lim), lim);
 }
 
-/* Select roll, pitch and yaw target angles from the three knowledges and apply them. */
+/* Select roll, pitch and yaw target angles from the three knowledges and apply them. The actions are in
+ * centre-out order (disc_centre_out_bin): action 0 is the level angle, so an unvisited state flies level. */
 int d2_drone_decide(d2_drone_t *c, policy_t *p, const int16_t *const rows[3], uint32_t n_actions,
                     const disc_axis_t *angle_axis, uint32_t *actions_out)
 {
@@ -179,8 +180,10 @@ int d2_drone_decide(d2_drone_t *c, policy_t *p, const int16_t *const rows[3], ui
     q16_t ang[3];
     for (uint32_t k = 0u; k < 3u; k++) {
         uint32_t a;
+        uint32_t bin = 0u;
         int rc = policy_step(p, rows[k], n_actions, &a);
-        if (rc == MFLC_OK) rc = disc_axis_value(angle_axis, a, &ang[k]);
+        if (rc == MFLC_OK) rc = disc_centre_out_bin(n_actions, a, &bin);
+        if (rc == MFLC_OK) rc = disc_axis_value(angle_axis, bin, &ang[k]);
         if (rc != MFLC_OK) return rc;
         if (actions_out != NULL) actions_out[k] = a;
     }

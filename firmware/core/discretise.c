@@ -75,6 +75,16 @@ int disc_axis_value(const disc_axis_t *axis, uint32_t i, q16_t *value_out)
     return MFLC_OK;
 }
 
+/* Centre-out action order: 0 -> c, odd i -> c - (i + 1) / 2, even i -> c + i / 2, with c = n / 2. */
+int disc_centre_out_bin(uint32_t n, uint32_t i, uint32_t *bin_out)
+{
+    if (bin_out == NULL) return MFLC_ERR_ARG;
+    if (i >= n) return MFLC_ERR_RANGE;
+    uint32_t c = n / 2u;
+    *bin_out = (i & 1u) != 0u ? c - (i + 1u) / 2u : c + i / 2u;
+    return MFLC_OK;
+}
+
 /* Product of the bins of all axes. */
 int disc_state_count(const disc_axis_t *axes, size_t n_axes, uint32_t *count_out)
 {
@@ -124,9 +134,16 @@ static uint32_t crc_le32(uint32_t crc, int32_t v)
 int disc_hash(const disc_axis_t *state_axes, size_t n_state, const disc_axis_t *action_axes, size_t n_action,
               uint32_t *hash_out)
 {
+    return disc_hash_ordered(state_axes, n_state, action_axes, n_action, DISC_ORDER_GRID, hash_out);
+}
+
+int disc_hash_ordered(const disc_axis_t *state_axes, size_t n_state, const disc_axis_t *action_axes,
+                      size_t n_action, uint8_t order, uint32_t *hash_out)
+{
     if (hash_out == NULL || n_state > DISC_MAX_AXES || n_action > DISC_MAX_AXES) return MFLC_ERR_ARG;
     if ((n_state > 0 && state_axes == NULL) || (n_action > 0 && action_axes == NULL)) return MFLC_ERR_ARG;
-    uint8_t hdr[4] = {1u, (uint8_t)n_state, (uint8_t)n_action, 0u};
+    if (order > DISC_ORDER_CENTRE_OUT) return MFLC_ERR_ARG;
+    uint8_t hdr[4] = {1u, (uint8_t)n_state, (uint8_t)n_action, order};
     uint32_t crc = crc32_update(0u, hdr, sizeof hdr);
     for (size_t k = 0; k < n_state + n_action; k++) {
         const disc_axis_t *a = k < n_state ? &state_axes[k] : &action_axes[k - n_state];

@@ -39,13 +39,19 @@
  *     byte 0      layout version, = 1
  *     byte 1      number of state axes  (Ns)
  *     byte 2      number of action axes (Na)
- *     byte 3      0
+ *     byte 3      action order: 0 = grid order (action i is grid point i), 1 = centre-out
+ *                 (disc_centre_out_bin: action 0 is the middle grid point, then alternately below and above)
  *     then for each state axis in order, then each action axis in order, 12 bytes:
  *         int32 min, int32 max, int32 step   (Q16.16 raw, little-endian, two's complement)
- * Length = 4 + 12 * (Ns + Na). Python: zlib.crc32(bytes([1, ns, na, 0]) + b"".join(
+ * Length = 4 + 12 * (Ns + Na). Python: zlib.crc32(bytes([1, ns, na, order]) + b"".join(
  *     struct.pack("<iii", mn, mx, st) for (mn, mx, st) in state_axes + action_axes)).
- * The header bytes keep e.g. states (x, omega) + action (dx) distinct from state (x) + actions (omega, dx).
+ * The header bytes keep e.g. states (x, omega) + action (dx) distinct from state (x) + actions (omega, dx),
+ * and a table learned with one action order from being flown with the other.
  */
+
+/* Action orders of the hash's byte 3. */
+#define DISC_ORDER_GRID 0u
+#define DISC_ORDER_CENTRE_OUT 1u
 
 /* Maximum number of axes accepted by the multi-axis functions and the hash. */
 #define DISC_MAX_AXES 8u
@@ -68,6 +74,12 @@ MFLC_WARN_UNUSED int disc_axis_index(const disc_axis_t *axis, q16_t v, uint32_t 
  * 0.05 i); MFLC_ERR_RANGE if i >= n. Scaling and overflow: int64 product, saturated to Q16.16. */
 MFLC_WARN_UNUSED int disc_axis_value(const disc_axis_t *axis, uint32_t i, q16_t *value_out);
 
+/* Grid point of action index i in centre-out order over n points: with c = n / 2, action 0 is point c, then
+ * c - 1, c + 1, c - 2, c + 2, ... (n = 11: 5, 4, 6, 3, 7, ..., 0, 10; n = 4: 2, 1, 3, 0). A greedy choice
+ * among equal values (an unvisited state) then takes the middle point, e.g. a level attitude, not an edge.
+ * MFLC_ERR_RANGE if i >= n. */
+MFLC_WARN_UNUSED int disc_centre_out_bin(uint32_t n, uint32_t i, uint32_t *bin_out);
+
 /* Number of states of a multi-axis space (product of bins); MFLC_ERR_RANGE if it exceeds 2^32-1. */
 MFLC_WARN_UNUSED int disc_state_count(const disc_axis_t *axes, size_t n_axes, uint32_t *count_out);
 
@@ -75,8 +87,13 @@ MFLC_WARN_UNUSED int disc_state_count(const disc_axis_t *axes, size_t n_axes, ui
 MFLC_WARN_UNUSED int disc_state_index(const disc_axis_t *axes, size_t n_axes, const q16_t *values,
                                       uint32_t *index_out);
 
-/* Discretisation hash (CRC-32 of the canonical serialisation above). */
+/* Discretisation hash (CRC-32 of the canonical serialisation above), grid action order. */
 MFLC_WARN_UNUSED int disc_hash(const disc_axis_t *state_axes, size_t n_state, const disc_axis_t *action_axes,
                                size_t n_action, uint32_t *hash_out);
+
+/* Discretisation hash with an action order (DISC_ORDER_*); MFLC_ERR_ARG for an unknown order. */
+MFLC_WARN_UNUSED int disc_hash_ordered(const disc_axis_t *state_axes, size_t n_state,
+                                       const disc_axis_t *action_axes, size_t n_action, uint8_t order,
+                                       uint32_t *hash_out);
 
 #endif /* MFLC_DISCRETISE_H */

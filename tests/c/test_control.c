@@ -618,10 +618,20 @@ static void test_d2_drone_decide(void)
     CHECK_EQ(acts[0], 7);
     CHECK_EQ(acts[1], 2);
     CHECK_EQ(acts[2], 5);
-    CHECK_EQ(c.learned.roll, Q16_MILLI(-250) + 7 * Q16_MILLI(50));
-    CHECK_EQ(c.learned.pitch, Q16_MILLI(-250) + 2 * Q16_MILLI(50));
-    CHECK_EQ(c.learned.yaw, Q16_MILLI(-250) + 5 * Q16_MILLI(50));
-    const disc_axis_t narrow = {Q16_MILLI(-100), Q16_MILLI(100), Q16_MILLI(50)}; /* 5 points: action 7 has no angle */
+    /* centre-out order: action 7 -> grid point 1 (-0.2), 2 -> 6 (+0.05), 5 -> 2 (-0.15) */
+    CHECK_EQ(c.learned.roll, Q16_MILLI(-250) + 1 * Q16_MILLI(50));
+    CHECK_EQ(c.learned.pitch, Q16_MILLI(-250) + 6 * Q16_MILLI(50));
+    CHECK_EQ(c.learned.yaw, Q16_MILLI(-250) + 2 * Q16_MILLI(50));
+    /* an unvisited state (every value equal) flies level on all three axes */
+    const int16_t zero[11] = {0};
+    const int16_t *level[3] = {zero, zero, zero};
+    CHECK_EQ(d2_drone_decide(&c, &p, level, 11, &ang, acts), MFLC_OK);
+    CHECK_EQ(acts[0], 0);
+    const q16_t mid = Q16_MILLI(-250) + 5 * Q16_MILLI(50); /* grid point 5: 1 LSB, the Q16.16 grid's zero */
+    CHECK_EQ(c.learned.roll, mid);
+    CHECK_EQ(c.learned.pitch, mid);
+    CHECK_EQ(c.learned.yaw, mid);
+    const disc_axis_t narrow = {Q16_MILLI(-100), Q16_MILLI(100), Q16_MILLI(50)}; /* 5 points: action 2 (point 6) has no angle */
     CHECK_EQ(d2_drone_decide(&c, &p, rows, 11, &narrow, acts), MFLC_ERR_RANGE);
     CHECK_EQ(d2_drone_decide(&c, &p, rows, 11, NULL, acts), MFLC_ERR_ARG);
 }

@@ -244,6 +244,40 @@ static void test_hash(void)
     CHECK_EQ(disc_hash(st, 2, &AX_DX, 1, NULL), MFLC_ERR_ARG);
     const disc_axis_t bad[1] = {{0, 0, 0}};
     CHECK_EQ(disc_hash(bad, 1, NULL, 0, &h), MFLC_ERR_ARG);
+    /* the action order is byte 3: zlib.crc32(bytes([1, 2, 1, 1]) + the same axes) == 0x987a8fef */
+    CHECK_EQ(disc_hash_ordered(st, 2, &AX_DX, 1, DISC_ORDER_GRID, &h2), MFLC_OK);
+    CHECK_EQ(h2, h);
+    CHECK_EQ(disc_hash_ordered(st, 2, &AX_DX, 1, DISC_ORDER_CENTRE_OUT, &h2), MFLC_OK);
+    CHECK_EQ(h2, 0x987a8fefu);
+    CHECK_EQ(disc_hash_ordered(st, 2, &AX_DX, 1, 2u, &h2), MFLC_ERR_ARG);
+}
+
+/* Centre-out action order: every grid point once, the middle first, then alternately below and above. */
+static void test_centre_out(void)
+{
+    static const uint32_t want11[11] = {5, 4, 6, 3, 7, 2, 8, 1, 9, 0, 10};
+    static const uint32_t want4[4] = {2, 1, 3, 0};
+    uint32_t b = 99;
+    for (uint32_t i = 0; i < 11u; i++) {
+        CHECK_EQ(disc_centre_out_bin(11, i, &b), MFLC_OK);
+        CHECK_EQ(b, want11[i]);
+    }
+    for (uint32_t i = 0; i < 4u; i++) {
+        CHECK_EQ(disc_centre_out_bin(4, i, &b), MFLC_OK);
+        CHECK_EQ(b, want4[i]);
+    }
+    for (uint32_t n = 1; n < 40u; n++) { /* a permutation for every n */
+        uint64_t seen = 0;
+        for (uint32_t i = 0; i < n; i++) {
+            CHECK_EQ(disc_centre_out_bin(n, i, &b), MFLC_OK);
+            CHECK(b < n);
+            seen |= 1ull << b;
+        }
+        CHECK_EQ(seen, (n == 64u) ? ~0ull : ((1ull << n) - 1u));
+    }
+    CHECK_EQ(disc_centre_out_bin(11, 11, &b), MFLC_ERR_RANGE);
+    CHECK_EQ(disc_centre_out_bin(0, 0, &b), MFLC_ERR_RANGE);
+    CHECK_EQ(disc_centre_out_bin(11, 0, NULL), MFLC_ERR_ARG);
 }
 
 int main(void)
@@ -254,6 +288,7 @@ int main(void)
     RUN_TEST(test_state_index);
     RUN_TEST(test_errors);
     RUN_TEST(test_hash);
+    RUN_TEST(test_centre_out);
     RUN_TEST(test_matches_int64_reference);
     return CHECK_DONE();
 }

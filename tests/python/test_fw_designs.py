@@ -51,9 +51,15 @@ class Axis:
         return struct.pack("<iii", self.mn, self.mx, self.st)
 
 
-def disc_hash(state_axes: list[Axis], action_axes: list[Axis]) -> int:
-    blob = bytes([1, len(state_axes), len(action_axes), 0]) + b"".join(a.pack() for a in state_axes + action_axes)
+def disc_hash(state_axes: list[Axis], action_axes: list[Axis], order: int = 0) -> int:
+    blob = bytes([1, len(state_axes), len(action_axes), order]) + b"".join(a.pack() for a in state_axes + action_axes)
     return zlib.crc32(blob) & 0xFFFFFFFF
+
+
+def centre_out(n: int, i: int) -> int:
+    """The D2 drone's action order (firmware/core/discretise.h): 0 -> n // 2, then one below, one above, ..."""
+    c = n // 2
+    return c - (i + 1) // 2 if i % 2 else c + i // 2
 
 
 # ------------------------------------------------------------------ link helpers
@@ -221,7 +227,7 @@ def test_d2_drone_sparse_knowledge_decisions_and_pd(fw):
     fw.set_param("design", 3)
     info = fw.hello()
     assert info.design == "D2_DRONE" and info.max_tables == 3 and info.table_capacity == 16384
-    h = disc_hash([DR_P, DR_P, DR_P, DR_P], [DR_A])
+    h = disc_hash([DR_P, DR_P, DR_P, DR_P], [DR_A], order=1)
     s0, s1 = drone_state(-6, -4, 0, 0), drone_state(-2, -2, 2, 0)
     best = {0: (8, 1), 1: (2, 9), 2: (6, 5)}  # table -> best action in s0, s1
     for tid in range(3):
@@ -236,7 +242,7 @@ def test_d2_drone_sparse_knowledge_decisions_and_pd(fw):
     def angles(act: M.ActDroneMsg) -> tuple[float, ...]:
         return tuple(round(a / 1e4, 4) for a in act.att)
 
-    want0 = tuple(DR_A.value(best[t][0]) for t in range(3))
+    want0 = tuple(DR_A.value(centre_out(11, best[t][0])) for t in range(3))
     for k in range(100):  # decision on the first tick, held for the 1 s renewal period
         tick += 1
         act, exps = step(fw, drone(tick, -6, -4), M.ActDroneMsg)
@@ -247,7 +253,7 @@ def test_d2_drone_sparse_knowledge_decisions_and_pd(fw):
     tick += 1
     act, exps = step(fw, drone(tick, -2, -2, vx=2.0), M.ActDroneMsg)  # 101st tick: renewal
     assert act.flags & 8
-    assert angles(act) == pytest.approx(tuple(DR_A.value(best[t][1]) for t in range(3)), abs=1e-4)
+    assert angles(act) == pytest.approx(tuple(DR_A.value(centre_out(11, best[t][1])) for t in range(3)), abs=1e-4)
     assert [e.table_id for e in exps] == [0, 1, 2]
     for e in exps:
         assert (e.state, e.action, e.next_state, e.next_action) == (s0, best[e.table_id][0], s1, best[e.table_id][1])
@@ -255,11 +261,11 @@ def test_d2_drone_sparse_knowledge_decisions_and_pd(fw):
         assert e.raw[5] == round(np.hypot(10, 8) * 1000) - 1 or e.raw[5] == round(np.hypot(10, 8) * 1000)
         assert abs(e.raw[6] - np.hypot(6, 6) * 1000) <= 1 and e.raw[7] == 0 and list(e.raw[8:10]) == [4000, 4000]
 
-    # an absent state reads the default 0 everywhere: greedy takes action 0 (-0.25 rad) at the next renewal
+    # an absent state reads the default 0 everywhere: greedy takes action 0, the level angle, at the next renewal
     for _ in range(100):
         tick += 1
         act, exps = step(fw, drone(tick, 8, 8), M.ActDroneMsg)
-    assert act.flags & 8 and angles(act) == pytest.approx((-0.25, -0.25, -0.25), abs=1e-4)
+    assert act.flags & 8 and angles(act) == pytest.approx((0.0, 0.0, 0.0), abs=1e-4)
 
     # within 1 m of the goal the position PDs fly: pitch = -0.15 (4 - x) + 0.3 vx, roll = 0.15 (4 - y) - 0.3 vy
     tick += 1
@@ -281,7 +287,7 @@ def test_d2_drone_sparse_knowledge_decisions_and_pd(fw):
 
 def test_d2_drone_sparse_capacity(fw):
     fw.set_param("design", 3)
-    h = disc_hash([DR_P, DR_P, DR_P, DR_P], [DR_A])
+    h = disc_hash([DR_P, DR_P, DR_P, DR_P], [DR_A], order=1)
     cap = 16384 // 28
     assert cap == 585
     rows = {s * 25: [s % 100] * 11 for s in range(cap)}

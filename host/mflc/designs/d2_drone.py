@@ -29,7 +29,7 @@ from mflc.designs.base import Design, Progress, TableSpec, TrialPlan
 from mflc.errors import ConfigError
 from mflc.learning import experiment as X
 from mflc.learning.d2_drone import D2DroneConfig, check_geometry, clearance_m, q_update, reward
-from mflc.learning.recognition import disc_hash
+from mflc.learning.recognition import ORDER_CENTRE_OUT, disc_hash
 from mflc.protocol import messages as M
 from mflc.rig import Tick
 
@@ -134,7 +134,7 @@ class D2Drone(Design):
         self.n_op = int(round(cfg.episode_time_s / 0.01))
         self.current = 0
         self.eval_traces: dict[int, list[tuple[float, ...]]] = {}
-        self._hash = disc_hash(list(cfg.axes), [cfg.angle])
+        self._hash = disc_hash(list(cfg.axes), [cfg.angle], ORDER_CENTRE_OUT)
         self.body_radius_m = float(cfg.plant_overrides.get("body_radius_m", BODY_RADIUS_M))
 
     # ------------------------------------------------------------------ knowledge and firmware

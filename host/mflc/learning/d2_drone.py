@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from mflc.errors import ConfigError
-from mflc.learning.recognition import Axis
+from mflc.learning.recognition import Axis, centre_out_bin
 
 __all__ = ["D2DroneConfig", "check_geometry", "q_update", "reward", "state_index"]
 
@@ -79,6 +79,17 @@ class D2DroneConfig:
     @property
     def angle(self) -> Axis:
         return Axis(*self.angle_axis)
+
+    def action_angle(self, action: int) -> float:
+        """The target angle [rad] of an action index: centre-out order (disc_centre_out_bin), so action 0 is
+        the level angle and a greedy choice in an unvisited state (all values equal) flies level."""
+        return self.angle.value(centre_out_bin(self.angle.n, action))
+
+    def angle_action(self, angle_rad: float) -> int:
+        """The action index whose angle is nearest ``angle_rad`` (the inverse of :meth:`action_angle`)."""
+        n = self.angle.n
+        b = self.angle.index(angle_rad)
+        return next(i for i in range(n) if centre_out_bin(n, i) == b)
 
     @property
     def n_states(self) -> int:
@@ -207,7 +218,7 @@ def run_reference(cfg: D2DroneConfig, plant: Any, target: int, seed: int, *, fir
                     for t in range(3):
                         q_update(cfg, q[t], prev[0], prev[1][t], reward(cfg, prev[2], d), s)
                 prev = (s, acts, d)
-                att = tuple(max(-lim, min(lim, cfg.angle.value(a))) for a in acts)  # type: ignore[assignment]
+                att = tuple(max(-lim, min(lim, cfg.action_angle(a))) for a in acts)  # type: ignore[assignment]
             since += 1
             plant.step({"roll": att[0], "pitch": att[1], "yaw": att[2], "altitude_m": cfg.altitude_m})
             if clearance_m(cfg.obstacles, plant.x, plant.y, radius) < 0:

@@ -14,7 +14,12 @@ import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-__all__ = ["Axis", "disc_hash", "q16_raw"]
+__all__ = ["ORDER_CENTRE_OUT", "ORDER_GRID", "Axis", "centre_out_bin", "disc_hash", "q16_raw"]
+
+ORDER_GRID = 0
+"""Action i is grid point i (disc_hash byte 3 = 0)."""
+ORDER_CENTRE_OUT = 1
+"""Action 0 is the middle grid point, then alternately below and above (disc_hash byte 3 = 1)."""
 
 
 def q16_raw(v: float) -> int:
@@ -55,9 +60,21 @@ class Axis:
         return 0 if i < 0 else min(i, self.n - 1)
 
 
-def disc_hash(state_axes: Sequence[Axis], action_axes: Sequence[Axis]) -> int:
-    """CRC-32 of the header (1, n_state_axes, n_action_axes, 0) and every axis's (min, max, step) raw values."""
-    body = bytes([1, len(state_axes), len(action_axes), 0])
+def centre_out_bin(n: int, i: int) -> int:
+    """Grid point of action ``i`` of ``n`` in centre-out order (disc_centre_out_bin): with ``c = n // 2``,
+    0 -> c, then c - 1, c + 1, c - 2, c + 2, ... (n = 11: 5, 4, 6, 3, 7, ...; n = 4: 2, 1, 3, 0)."""
+    if not 0 <= i < n:
+        raise IndexError(f"action {i} outside 0..{n - 1}")
+    c = n // 2
+    return c - (i + 1) // 2 if i & 1 else c + i // 2
+
+
+def disc_hash(state_axes: Sequence[Axis], action_axes: Sequence[Axis], order: int = ORDER_GRID) -> int:
+    """CRC-32 of the header (1, n_state_axes, n_action_axes, order) and every axis's (min, max, step) raw
+    values (disc_hash_ordered; ``order`` one of ORDER_GRID, ORDER_CENTRE_OUT)."""
+    if order not in (ORDER_GRID, ORDER_CENTRE_OUT):
+        raise ValueError(f"unknown action order {order}")
+    body = bytes([1, len(state_axes), len(action_axes), order])
     for a in (*state_axes, *action_axes):
         body += struct.pack("<iii", *a.raw)
     return zlib.crc32(body) & 0xFFFFFFFF
