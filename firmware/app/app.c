@@ -81,7 +81,7 @@ q16_t app_from_raw(int32_t v, int32_t div)
         return (n32 >= 0 ? n32 + div / 2 : n32 - div / 2) / div;
     }
     int64_t n = (int64_t)v * 65536;
-    int64_t q = (n >= 0 ? n + div / 2 : n - div / 2) / div;
+    int64_t q = fixp_sdivmod64(n >= 0 ? n + div / 2 : n - div / 2, div, NULL);
     return q16_sat32(q);
 }
 

@@ -351,7 +351,7 @@ static q16_t init_tick(d1_ctrl_t *c, const d1_sensors_t *s, d1_select_fn select,
     q16_t v;
     if (c->upright) {
         /* step = transport_speed * 0.01 s in Q32.32: speed (Q16.16) * 2^16 / 100, rounded */
-        int64_t step = ((int64_t)k->transport_speed * 65536 + 50) / 100;
+        int64_t step = fixp_sdivmod64((int64_t)k->transport_speed * 65536 + 50, 100, NULL);
         int64_t rel = (int64_t)k->release_x * 65536;
         int64_t d = rel - c->x_ref;
         int64_t ad = d < 0 ? -d : d;

@@ -21,7 +21,7 @@ static int axis_last(const disc_axis_t *axis, uint32_t *last_out)
     if (span <= UINT32_MAX - half) {
         last = (span + half) / step;
     } else {
-        last = (uint32_t)(((uint64_t)span + half) / step);
+        last = (uint32_t)fixp_udivmod64((uint64_t)span + half, step, NULL);
     }
     if (last > 65534u) return MFLC_ERR_ARG; /* n > 65535 */
     *last_out = last;
@@ -48,7 +48,7 @@ static uint32_t axis_index(const disc_axis_t *axis, q16_t v, uint32_t last)
     if (d >= span) return last; /* i does not decrease with d and is n - 1 at d = span */
     uint32_t step = (uint32_t)axis->step;
     uint32_t half = step / 2u;
-    uint32_t i = d <= UINT32_MAX - half ? (d + half) / step : (uint32_t)(((uint64_t)d + half) / step);
+    uint32_t i = d <= UINT32_MAX - half ? (d + half) / step : (uint32_t)fixp_udivmod64((uint64_t)d + half, step, NULL);
     return i > last ? last : i;
 }
 

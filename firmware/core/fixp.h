@@ -111,11 +111,22 @@ static inline q16_t q16_mul(q16_t a, q16_t b)
     return q16_sat32(q16_round_shift16((int64_t)a * (int64_t)b));
 }
 
+/* 64-bit division and remainder as C's / and % on uint64_t, without the C library's 64-bit division
+ * (__aeabi_uldivmod / __udivmoddi4: about 0.9 KB of the 32 KiB flash budget, issue 15): one hardware
+ * 32-bit divide when both operands fit 32 bits, else shift-subtract over the quotient's bits only (a
+ * Q16.16 quotient of a Q32.32 numerator: about 17 steps). d == 0 gives UINT64_MAX, remainder n.
+ * rem_out may be NULL. */
+uint64_t fixp_udivmod64(uint64_t n, uint64_t d, uint64_t *rem_out);
+
+/* Signed: the quotient truncated toward zero, the remainder with the dividend's sign, as C's / and % on
+ * int64_t; d != 0 and not INT64_MIN / -1 (undefined in C too). rem_out may be NULL. */
+int64_t fixp_sdivmod64(int64_t n, int64_t d, int64_t *rem_out);
+
 /* Round-to-nearest signed 64-bit division (half away from zero); d != 0. */
 static inline int64_t q16_div_round64(int64_t n, int64_t d)
 {
-    int64_t q = n / d;
-    int64_t r = n % d;
+    int64_t r;
+    int64_t q = fixp_sdivmod64(n, d, &r);
     /* |2r| >= |d| -> round the quotient away from zero */
     int64_t ar = r < 0 ? -r : r;
     int64_t ad = d < 0 ? -d : d;

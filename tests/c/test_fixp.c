@@ -9,6 +9,11 @@ static double q2d(q16_t q) { return (double)q / 65536.0; }
 
 /* Deterministic test-side generator (xorshift64*), independent of the core's PRNG. */
 static uint64_t rs = 0x9E3779B97F4A7C15ull;
+static uint64_t rnd(void)
+{
+    rs ^= rs >> 12; rs ^= rs << 25; rs ^= rs >> 27;
+    return rs * 2685821657736338717ull;
+}
 static uint32_t rnd32(void)
 {
     rs ^= rs >> 12; rs ^= rs << 25; rs ^= rs >> 27;
@@ -150,6 +155,37 @@ static void test_sin_cos(void)
     CHECK(worst_c <= 1.0);
 }
 
+/* The library-free 64-bit division equals C's / and % on random operands of every size and sign. */
+static void test_div64(void)
+{
+    uint32_t bad = 0;
+    for (int k = 0; k < 200000; k++) {
+        uint64_t a = rnd(), b = rnd();
+        unsigned sa = (unsigned)(rnd() % 64u), sb = (unsigned)(rnd() % 64u);
+        a >>= sa;
+        b >>= sb;
+        if (b == 0u) b = 1u + (rnd() & 7u);
+        uint64_t ur;
+        if (fixp_udivmod64(a, b, &ur) != a / b || ur != a % b) bad++;
+        int64_t n = (int64_t)a, d = (int64_t)b;
+        if (n == INT64_MIN && d == -1) continue;
+        int64_t sr;
+        if (fixp_sdivmod64(n, d, &sr) != n / d || sr != n % d) bad++;
+        if (fixp_sdivmod64(-n / 2, d, &sr) != (-n / 2) / d || sr != (-n / 2) % d) bad++;
+    }
+    CHECK_EQ(bad, 0u);
+    uint64_t r = 0;
+    CHECK_EQ(fixp_udivmod64(UINT64_MAX, 1u, &r), UINT64_MAX);
+    CHECK_EQ(r, 0u);
+    CHECK_EQ(fixp_udivmod64(UINT64_MAX, UINT64_MAX, &r), 1u);
+    CHECK_EQ(fixp_udivmod64(5u, 0u, &r), UINT64_MAX); /* defined for d == 0: no trap */
+    CHECK_EQ(r, 5u);
+    CHECK_EQ(fixp_sdivmod64(-7, 2, NULL), -3);
+    CHECK_EQ(q16_div_round64(-7, 2), -4); /* half away from zero */
+    CHECK_EQ(q16_div_round64(7, -2), -4);
+    CHECK_EQ(q16_div_round64(INT64_MIN + 1, INT64_MAX), -1);
+}
+
 int main(void)
 {
     RUN_TEST(test_constants);
@@ -158,5 +194,6 @@ int main(void)
     RUN_TEST(test_conversion);
     RUN_TEST(test_wrap);
     RUN_TEST(test_sin_cos);
+    RUN_TEST(test_div64);
     return CHECK_DONE();
 }

@@ -56,8 +56,6 @@ def test_default_image_fits_the_f405_sram() -> None:
     assert img["sram_bytes"] <= sr.SRAM_BYTES
 
 
-@pytest.mark.xfail(strict=True, reason="issue 15's 32 KiB budget is missed since protocol v2 (33,832 B, "
-                   "docs/BENCHMARKS.md 'Size'); strict: when the image fits, remove this marker")
 def test_default_image_fits_32_kib_of_flash() -> None:
     """What gets programmed (.text + .rodata + .data initialisers) of the default (QEMU board) image."""
     sr = _load()
