@@ -1045,6 +1045,45 @@ class DroneRig(DroneBridge):
         self.terminated = ev is not None
         return Tick(act, exps, self.obs, ev, self.terminated)
 
+    # ------------------------------------------------------------------ real time
+    last_event: str | None = None  # the rig's event of the latest real-time period (collision, range, None)
+
+    def run_realtime(self, seconds: float, *, gcs_streams: bool = True, **kw: Any) -> RealtimeStats:
+        """The knowledge flown in real time: the firmware in FREE_RUN on its own 100 Hz clock, the built-in vehicle
+        stepped 10 ms by each period of the bridge's wall-clock loop (``_Bridge.run_realtime``, ``kw`` its options),
+        the set points and the telemetry through the same MAVLink frames as in lockstep.
+
+        ``gcs_streams``: meanwhile the vehicle streams what a real one does (HEARTBEAT with its OFFBOARD mode,
+        SYS_STATUS, ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, ... at their usual rates) on its links, so a
+        ground station or a MAVSDK / pymavlink client on ``rig.mavlink.out`` watches the flight; afterwards only
+        the heartbeat again (and the bridge's own 100 Hz pair over ``udp``)."""
+        from .mavlink_vehicle import _DEFAULT_STREAMS
+
+        own = (self._mav2.MAVLINK_MSG_ID_ATTITUDE, self._mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+        streams = {mid: iv for mid, iv in _DEFAULT_STREAMS.items()
+                   if mid != self._mav2.MAVLINK_MSG_ID_HEARTBEAT and not (self._udp is not None and mid in own)}
+        self.last_event = None
+        if gcs_streams:
+            for mid, iv in streams.items():
+                self.vehicle.set_message_interval(mid, iv)
+        try:
+            return super().run_realtime(seconds, **kw)
+        finally:
+            if gcs_streams:
+                for mid in streams:
+                    self.vehicle.set_message_interval(mid, None)
+
+    def _rt_apply(self, act: M.Message | None) -> None:
+        """One real-time period: the latest command as SET_ATTITUDE_TARGET, the vehicle's 10 ms step, its
+        telemetry decoded into ``obs`` (the next HIL_DRONE), the rig's judgement of obstacles and range."""
+        self._send(self.attitude_target(act))  # type: ignore[arg-type]
+        self.setpoints_sent += 1
+        self.vehicle.step(wait_for_message_s=self.timeout_s if self._udp is not None else 0.0)
+        self._telemetry()
+        self._observe()
+        self.last_event = self._event()
+        self.terminated = self.last_event is not None
+
     def close(self) -> None:
         if self._udp is not None:
             self._udp.close()

@@ -226,19 +226,27 @@ def test_three_draws_are_the_references(seed: int) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ learning
-def test_learning_reaches_the_first_target(tmp_path: Path) -> None:
-    """A short schedule (one target, T3, 150 learning episodes) through the native firmware and the MAVLink vehicle:
-    the learning reaches the capture circle among the obstacles, more often as it goes on (lockstep: the same
-    figures on every machine). The greedy episode after it is recorded, not asserted: at this length it does not
-    reliably hold the target (docs/STATUS.md, chapter 3.3)."""
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """The short schedule (one target, 150 learning episodes + 1 greedy) through the native firmware, once for
+    the tests that read it: (run directory, the CLI's output)."""
     need(build_dir("native") / "mflc_fw", "native firmware")
-    out = tmp_path / "runs" / "d2_drone_obstacles" / "native"
+    out = tmp_path_factory.mktemp("short") / "runs" / "d2_drone_obstacles" / "native"
     r = subprocess.run([sys.executable, "-m", "mflc.cli", "train", str(EXP), "--out", str(out), "--no-progress",
                         "--set", f"arena.targets=[{SHORT_TARGET}]", "--set", f"schedule.episodes_per_target={SHORT}"],
                        cwd=ROOT, capture_output=True, text=True, timeout=1500)
     assert r.returncode == 0, r.stderr[-3000:]
+    return out, r.stdout
+
+
+def test_learning_reaches_the_first_target(short_run: tuple[Path, str], tmp_path: Path) -> None:
+    """A short schedule (one target, T3, 150 learning episodes) through the native firmware and the MAVLink vehicle:
+    the learning reaches the capture circle among the obstacles, more often as it goes on (lockstep: the same
+    figures on every machine). The greedy episode after it is recorded, not asserted: at this length it does not
+    reliably hold the target (docs/STATUS.md, chapter 3.3)."""
+    out, stdout = short_run
     res = json.loads((out / "results.json").read_text())
-    print("\n" + r.stdout)
+    print("\n" + stdout)
     t = res["targets"][0]
     lw = t["learning"]
     print(f"successes per 50 episodes {lw['successes']}, collisions {lw['collisions']}, "
@@ -251,11 +259,68 @@ def test_learning_reaches_the_first_target(tmp_path: Path) -> None:
     for k in ("0", "1", "2"):
         assert 0 < res["sparse_fill"][k]["peak_records"] <= res["sparse_fill"][k]["capacity"]
     rep = tmp_path / "REPORT.md"
-    r = subprocess.run([sys.executable, "-m", "mflc.cli", "report", "--runs", str(tmp_path / "runs"), "--out", str(rep)],
+    r = subprocess.run([sys.executable, "-m", "mflc.cli", "report", "--runs", str(out.parent.parent), "--out", str(rep)],
                        cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     text = rep.read_text()
     assert "## Chapter 3.3: the drone among obstacles" in text and "| T1 | (-6, 0) |" in text
+
+
+@pytest.mark.mavlink
+def test_learned_knowledge_flown_in_real_time_watched_by_a_mavlink_client(short_run: tuple[Path, str],
+                                                                          tmp_path: Path) -> None:
+    """The short run's knowledge flown in real time (`mflc eval --realtime 30`: the firmware free-runs on its own
+    100 Hz clock, the built-in vehicle steps on the wall clock) while a pymavlink client, as a ground station
+    would, listens where the vehicle streams (`mavlink.out`): it sees the vehicle armed in OFFBOARD and its
+    LOCAL_POSITION_NED reaching the target and holding it."""
+    import threading
+
+    from pymavlink import mavutil
+
+    out, _ = short_run
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
+    tx, ty = json.loads(SHORT_TARGET)
+    seen: dict[str, list] = {"offboard": [], "dist": []}
+    stop = threading.Event()
+
+    def watch() -> None:
+        while not stop.is_set():
+            m = gcs.recv_match(type=["HEARTBEAT", "LOCAL_POSITION_NED"], blocking=True, timeout=0.2)
+            if m is None or m.get_srcSystem() != 1:
+                continue
+            if m.get_type() == "HEARTBEAT":
+                custom = bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+                armed = bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                seen["offboard"].append(custom and armed and (m.custom_mode >> 16) & 0xFF == 6)  # PX4 OFFBOARD
+            else:
+                seen["dist"].append(float(np.hypot(m.x - tx, m.y - ty)))
+
+    th = threading.Thread(target=watch, daemon=True)
+    th.start()
+    try:
+        r = subprocess.run([sys.executable, "-m", "mflc.cli", "eval", str(EXP), "--knowledge", str(out / "knowledge.npz"),
+                            "--trials", "1", "--realtime", "30", "--out", str(tmp_path / "rt"),
+                            "--set", f"arena.targets=[{SHORT_TARGET}]", "--set", f'mavlink.out="udpout:127.0.0.1:{port}"'],
+                           cwd=ROOT, capture_output=True, text=True, timeout=300)
+    finally:
+        stop.set()
+        th.join(timeout=2)
+        gcs.close()
+    assert r.returncode == 0, r.stderr[-3000:]
+    trial = json.loads((tmp_path / "rt" / "trials.json").read_text())[-1]
+    rt = trial["realtime"]
+    print(f"\nreal time: {json.dumps(rt)}; greedy: reached {trial['reached']}, held {trial['held']}, "
+          f"final error {trial['final_error_m']:.3f} m; the client saw {len(seen['offboard'])} heartbeats, "
+          f"{len(seen['dist'])} positions, closest {min(seen['dist'], default=float('nan')):.3f} m")
+    assert rt["answered"] >= 0.95 * rt["sent"], rt
+    assert seen["offboard"] and all(seen["offboard"][1:]), "the client did not see the vehicle in OFFBOARD"
+    d = seen["dist"]
+    assert len(d) > 300 and d[0] > 5.0, "the client saw no flight from the start"  # LOCAL_POSITION_NED at 20 Hz
+    assert min(d) < 1.0 and d[-1] < 0.2, f"the client saw the vehicle end {d[-1]:.2f} m from the target"
+    assert trial["reached"] and trial["held"] and not trial["collision"]
 
 
 SHORT = 150

@@ -86,7 +86,10 @@ _SCHEMA: X.Schema = [
     ("control.pd_latch", "pd_latch", "bool", None, ""),
     ("control.thrust", "thrust", "num", lambda v: 0 < v < 1, "must be in (0, 1)"),
     ("mavlink.transport", "transport", "str:inproc|udp", None, ""),
+    ("mavlink.out", "mavlink_out", "str", None, ""),
 ]
+#: where the vehicle streams MAVLink for a ground station when the file does not say (QGroundControl's port)
+_OPTIONAL = {"mavlink.out": "udpout:127.0.0.1:14550"}
 
 
 def parse_d2_drone(doc: dict[str, Any], where: str = "<experiment>") -> D2DroneConfig:
@@ -99,7 +102,7 @@ def parse_d2_drone(doc: dict[str, Any], where: str = "<experiment>") -> D2DroneC
     schema = [s for s in _SCHEMA if s[0] != "arena.start"]
     doc_wo = json.loads(json.dumps(doc))
     del doc_wo["arena"]["start"]
-    v = X.parse_with(doc_wo, schema, where)
+    v = X.parse_with(doc_wo, schema, where, optional=_OPTIONAL)
     v["start"] = (float(start[0]), float(start[1]))
     v["plant_overrides"] = dict(doc.get("plant", {}))
     v["sensors"] = dict(doc.get("sensors", {}))
@@ -124,6 +127,7 @@ class D2Drone(Design):
     key: ClassVar[str] = "D2_DRONE"
     firmware_design: ClassVar[M.Design] = M.Design.D2_DRONE
     rig_kind: ClassVar[str] = "drone"
+    realtime_capable: ClassVar[bool] = True  # `mflc eval --realtime`: the vehicle stepped on the wall clock
 
     def __init__(self, cfg: D2DroneConfig, seed: int | None = None) -> None:
         super().__init__(cfg, cfg.seed if seed is None else seed)
@@ -162,7 +166,7 @@ class D2Drone(Design):
         c = self.cfg
         return {"vehicle": dict(c.plant_overrides), "sensors": dict(c.sensors),
                 "arena": {"bounds_m": c.bounds_m, "obstacles": [list(o) for o in c.obstacles]},
-                "mavlink": {"transport": c.transport}}
+                "mavlink": {"transport": c.transport, "out": c.mavlink_out}}
 
     def firmware_params(self, rig: Any) -> dict[str, float]:
         c = self.cfg

@@ -67,6 +67,7 @@ class D2DroneConfig:
     pd_latch: bool
     thrust: float
     transport: str
+    mavlink_out: str = "udpout:127.0.0.1:14550"
     plant_overrides: dict[str, Any] = field(default_factory=dict)
     sensors: dict[str, Any] = field(default_factory=dict)
 

@@ -300,7 +300,8 @@ class Trainer:
 
             def on_period(_tick: int, act: Any) -> None:
                 if act is not None:
-                    d.on_tick(Tick(act, [], rig.obs, None, rig.terminated), prog)  # type: ignore[attr-defined]
+                    d.on_tick(Tick(act, [], rig.obs, getattr(rig, "last_event", None), rig.terminated),  # type: ignore[attr-defined]
+                              prog)
                 prog.sim_time_s += rig.dt_s
                 prog.ticks += 1
 
