@@ -272,6 +272,52 @@ def test_two_rigs_at_once_distinct_system_ids_moving_values(tmp_path: Path, nati
     assert hb_ids == set(trials)
 
 
+@pytest.mark.parametrize("exp, sets", [
+    ("d2_drone_obstacles", ["arena.targets=[[-6.0, 0.0]]", "schedule.episodes_per_target=6"]),
+    ("d3_compound_robot", ["schedule.goal_episodes=2", "schedule.obstacle_episodes=2", "schedule.eval_tours=1"]),
+], ids=["drone", "robot"])
+def test_drone_and_robot_training_is_watched_from_a_ground_station(tmp_path: Path, native_fw: Path, exp: str,
+                                                                   sets: list[str]) -> None:
+    """Chapter 3.3 and 4 runs monitored: the ground station sees the learning (trial counting up) and the plant's
+    pose moving as LOCAL_POSITION_NED and ATTITUDE; beside the drone's learning (a second component,
+    ONBOARD_CONTROLLER) it also sees the MAVLink vehicle itself, a quadrotor in OFFBOARD (system 1)."""
+    port = free_port()
+    gcs = Gcs(port)
+    drone = exp.startswith("d2_drone")
+    if drone:
+        sets = [*sets, f'mavlink.out="udpout:127.0.0.1:{port}"']  # the vehicle streams to the same station
+    try:
+        r = subprocess.run([sys.executable, "-m", "mflc.cli", "train", exp, "--firmware", "native", "--out",
+                            str(tmp_path / "run"), "--no-progress", "--pin", "none",
+                            *(x for o in sets for x in ("--set", o)), "--mavlink", f"udpout:127.0.0.1:{port}"],
+                           capture_output=True, text=True, timeout=600)
+        time.sleep(0.3)
+    finally:
+        gcs.close()
+    assert r.returncode == 0, r.stderr[-3000:]
+    def src(m: Any) -> tuple[int, int]:
+        return m.get_srcSystem(), m.get_srcComponent()
+
+    learning = {src(m) for m in gcs.msgs if m.get_type() == "NAMED_VALUE_INT" and m.name == "trial"}
+    assert len(learning) == 1, learning
+    me = learning.pop()
+    trials = [m.value for m in gcs.msgs if m.get_type() == "NAMED_VALUE_INT" and m.name == "trial"]
+    assert max(trials) > min(trials), trials
+    hb = [m for m in gcs.msgs if m.get_type() == "HEARTBEAT" and src(m) == me]
+    want = mavlink2.MAV_TYPE_ONBOARD_CONTROLLER if drone else mavlink2.MAV_TYPE_GROUND_ROVER
+    assert hb and {m.type for m in hb} == {want}, {m.type for m in hb}
+    pos = [(m.x, m.y) for m in gcs.msgs if m.get_type() == "LOCAL_POSITION_NED" and src(m) == me]
+    att = [m for m in gcs.msgs if m.get_type() == "ATTITUDE" and src(m) == me]
+    assert len(pos) >= 5 and att, (len(pos), len(att))
+    xs, ys = np.array(pos).T
+    assert max(np.ptp(xs), np.ptp(ys)) > 0.5, "the pose the station saw did not move"
+    if drone:
+        assert me[1] == mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
+        vehicle = [m for m in gcs.msgs if m.get_type() == "HEARTBEAT" and src(m) == (1, 1)]
+        assert vehicle and all(m.type == mavlink2.MAV_TYPE_QUADROTOR for m in vehicle)
+        assert any((m.custom_mode >> 16) & 0xFF == 6 for m in vehicle), "the vehicle never showed OFFBOARD"
+
+
 def test_signing_refuses_unsigned_writes_and_commands(tmp_path: Path, native_fw: Path) -> None:
     key = signing_key("training rig secret")
     port = free_port()

@@ -25,7 +25,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mflc.designs.base import Design, Progress, TableSpec, TrialPlan
+from mflc.designs.base import DRONE_VIEW, Design, Progress, TableSpec, TrialPlan
 from mflc.errors import ConfigError
 from mflc.learning import experiment as X
 from mflc.learning.d2_drone import D2DroneConfig, check_geometry, clearance_m, q_update, reward
@@ -127,6 +127,7 @@ class D2Drone(Design):
     key: ClassVar[str] = "D2_DRONE"
     firmware_design: ClassVar[M.Design] = M.Design.D2_DRONE
     rig_kind: ClassVar[str] = "drone"
+    ground_view = DRONE_VIEW
     realtime_capable: ClassVar[bool] = True  # `mflc eval --realtime`: the vehicle stepped on the wall clock
 
     def __init__(self, cfg: D2DroneConfig, seed: int | None = None) -> None:

@@ -27,7 +27,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mflc.designs.base import Design, Progress, TableSpec, TrialPlan
+from mflc.designs.base import ROBOT_VIEW, Design, Progress, TableSpec, TrialPlan
 from mflc.errors import ConfigError
 from mflc.learning import d3 as L
 from mflc.learning import experiment as X
@@ -109,6 +109,7 @@ class D3(Design):
     key: ClassVar[str] = "D3"
     firmware_design = M.Design.D3_ROBOT
     rig_kind: ClassVar[str] = "robot"
+    ground_view = ROBOT_VIEW
     restarts_each_trial: ClassVar[bool] = True
 
     def __init__(self, cfg: L.D3Config, seed: int | None = None) -> None:
