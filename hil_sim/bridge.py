@@ -50,7 +50,7 @@ from mflc.rig import Tick
 from mflc.tracking import PoseFilter
 
 from .plants.cart_pendulum import CartPendulum, wrap_angle
-from .plants.robot import FieldMap, MobileRobot, bearing_to, distance_to, nearest_obstacle
+from .plants.robot import FieldMap, MobileRobot, bearing_to, distance_to, nearest_obstacle, nearest_obstacle_or_edge
 from .sensors import SensorModel
 from .tracker import ExternalTracker
 
@@ -474,8 +474,10 @@ class RobotBridge(_Bridge):
 
     def __init__(self, plant: MobileRobot, fw: FirmwareClient, goal: Sequence[float],
                  sensors: SensorModel | None = None, heartbeat_every: int = 20, *, start_tick: int = 0,
-                 tracker: ExternalTracker | None = None, pose_filter: PoseFilter | None = None) -> None:
+                 tracker: ExternalTracker | None = None, pose_filter: PoseFilter | None = None,
+                 field_edges: bool = False) -> None:
         super().__init__(fw, heartbeat_every, start_tick)
+        self.field_edges = field_edges  # the field's edge counts as an obstacle in HIL_ROBOT's nearest obstacle
         if sensors is not None and sensors.n_channels != 3:
             raise ConfigError("the robot sensor model needs 3 channels (x, y, heading)")
         if (tracker is None) != (pose_filter is None):
@@ -559,7 +561,10 @@ class RobotBridge(_Bridge):
         """The sensor frame for this tick, from the tracked pose."""
         seen = self.sensors.apply(self.tracked) if self.sensors is not None else self.tracked
         pose = (float(seen[0]), float(seen[1]), wrap_angle(float(seen[2])))
-        ob = nearest_obstacle(pose, self.plant.field, self.plant.params.body_radius_m)
+        if self.field_edges:
+            ob = nearest_obstacle_or_edge(pose, self.plant.field, self.plant.params.body_radius_m)
+        else:
+            ob = nearest_obstacle(pose, self.plant.field, self.plant.params.body_radius_m)
         flags = (_ROBOT_DONE if self.command is None else 0) | (_ROBOT_COLLISION if self.collision else 0)
         # no obstacle (or one beyond the frame's range): as far as the frame can say
         clearance = min(max(ob.clearance_m, 0.0), OBSTACLE_FAR_M)

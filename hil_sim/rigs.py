@@ -31,6 +31,7 @@ Robot spec (``kind = "robot"``, chapter 4)::
                        # heading_std_rad, dropout_probability; absent: the plant's own noisy pose each tick
     filter  = {...}    # the host's Kalman filter (mflc.tracking.PoseFilterParams); needs tracker
     sensors = {...}    # optional latency/noise/quantisation on the pose sent (3 channels: x, y, heading)
+    sensing = {field_edges = false}   # true: HIL_ROBOT's nearest obstacle is the nearest of the obstacles and the field's edge
 
 Every random source (sensor noise, the tracker) is seeded from the rig's ``seed``.
 """
@@ -152,7 +153,7 @@ class RobotRigs:
     kind = "robot"
 
     def plant(self, spec: Mapping[str, Any], *, seed: int) -> MobileRobot:
-        _check_keys(spec, {"plant", "map", "tracker", "filter", "sensors"}, "rig")
+        _check_keys(spec, {"plant", "map", "tracker", "filter", "sensors", "sensing"}, "rig")
         params = MobileRobotParams.from_dict(spec.get("plant", {}))
         fmap = map_from_spec(spec.get("map", {}), params.body_radius_m)
         return MobileRobot(params, fmap, seed=seed)
@@ -170,8 +171,10 @@ class RobotRigs:
         elif flt is not None:
             raise PlantConfigError("rig.filter: needs rig.tracker (the filter smooths the external tracker's frames)")
         goal = plant.field.goals[0]
+        sensing = dict(spec.get("sensing", {}))
+        _check_keys(sensing, {"field_edges"}, "rig.sensing")
         return RobotBridge(plant, fw, goal, sensor_model(spec.get("sensors"), 3, seed), tracker=tracker,
-                           pose_filter=pose_filter)
+                           pose_filter=pose_filter, field_edges=bool(sensing.get("field_edges", False)))
 
 
 ROBOT = RobotRigs()

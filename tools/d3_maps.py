@@ -3,7 +3,7 @@
 generated from the given seeds (hil_sim.maps), through the firmware, tracker and filter in the loop.
 
 Usage: tools/d3_maps.py KNOWLEDGE.npz --seeds 9001-9020 [--exp d3_compound_robot] [--firmware native]
-                        [--out runs/d3_maps.json]
+                        [--set KEY=VALUE ...] [--out runs/d3_maps.json]
 
 Prints a Markdown table (map seed, obstacles, goals reached, collisions, path length, min clearance) and the
 totals; ``--out`` also writes them as JSON. Equivalent to ``mflc eval EXP --knowledge FILE --trials 1
@@ -44,8 +44,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--exp", default="d3_compound_robot")
     ap.add_argument("--firmware", default="native")
     ap.add_argument("--out")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a key of the experiment file, as mflc train --set (the knowledge's own settings)")
     a = ap.parse_args(argv)
-    base = designs.load(designs.find_experiment(a.exp))
+    base = designs.load(designs.find_experiment(a.exp), overrides=a.set)
     with np.load(a.knowledge) as z:
         base.load_knowledge({k: z[k] for k in z.files})
     rows = []

@@ -65,7 +65,8 @@ static void d3_reset(app_t *a)
 static void d3_states(const app_t *a, const mflc_hil_robot_t *in, uint32_t st[2])
 {
     const app_d3_t *d = &a->u.d3;
-    q16_t dist[2] = {app_from_raw(in->goal_dist, 1000), app_from_raw(in->obst_dist, 1000)};
+    /* d3_o_offset: the obstacle's clearance plus one grid step keeps its direction at contact (README) */
+    q16_t dist[2] = {app_from_raw(in->goal_dist, 1000), q16_add(app_from_raw(in->obst_dist, 1000), P(D3_O_OFFSET))};
     q16_t bear[2] = {app_from_raw(in->goal_bearing, 10000), app_from_raw(in->obst_bearing, 10000)};
     bool two = P(D3_STATE_DIMS) == 2;
     for (unsigned t = 0; t < 2u; t++) {

@@ -117,7 +117,7 @@ def test_learning_matches_the_float_reference_decision_for_decision() -> None:
                             obst_dist_m=r.obst_dist, raw_collision=bool(r.collision),
                             success=bool(e.events & int(M.ExperienceEvents.SUCCESS)),
                             terminal=bool(e.events & int(M.ExperienceEvents.END)), ended_by=ended_by, phase=phase,
-                            next_state=e.next_state)
+                            next_state=e.next_state, obst_dist_prev_m=r.obst_dist_prev)
         if u is not None and learn:
             ref.learn(e.table_id, e.state, e.action, *u)
 

@@ -144,6 +144,7 @@ const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT] = {
     {122u, MFLC_PARAM_Q16, 0u, 0, 655360, 19661, NAME("d3_goal_radius")},
     {123u, MFLC_PARAM_U32, 1u, 1, 2, 1, NAME("d3_state_dims")},
     {124u, MFLC_PARAM_U32, 0u, 1, 3, 3, NAME("d3_agents")},
+    {125u, MFLC_PARAM_Q16, 1u, 0, 131072, 0, NAME("d3_o_offset")},
 };
 
 const mflc_msg_info_t *mflc_msg_info(uint8_t id)

@@ -17,7 +17,7 @@ extern "C" {
 #endif
 
 #define MFLC_PROTOCOL_VERSION 2u
-#define MFLC_SCHEMA_HASH 0xA099F371u
+#define MFLC_SCHEMA_HASH 0x18708804u
 #define MFLC_MAX_PAYLOAD 520u
 #define MFLC_TABLE_CHUNK_SIZE 512u
 #define MFLC_TABLE_GRANULE 32u
@@ -686,7 +686,8 @@ enum mflc_param_type { MFLC_PARAM_I32 = 0, MFLC_PARAM_Q16 = 1, MFLC_PARAM_U32 = 
 #define MFLC_PARAM_D3_GOAL_RADIUS 122u /* D3: EXPERIENCE success bit when goal_dist <= goal_radius [m] */
 #define MFLC_PARAM_D3_STATE_DIMS 123u /* D3 agent states: 1 signed distances dG, dO (11 / 9 states); 2 the seed's {dX, dY} in the robot frame (forward, left: 121 / 81 states) */
 #define MFLC_PARAM_D3_AGENTS 124u /* D3 learning agents merged (eq. 4.7): bit0 goal attainment (table 0), bit1 obstacle avoidance (table 1); 1 or 2 = one agent alone (training phases 1 and 2 of seed 4.5), 3 = the compound function */
-#define MFLC_PARAM_COUNT 102u
+#define MFLC_PARAM_D3_O_OFFSET 125u /* D3 obstacle state: the clearance plus this offset [m] before recognition (one obstacle grid step keeps the obstacle's direction at contact, where the centre cell would lose it) */
+#define MFLC_PARAM_COUNT 103u
 
 typedef struct {
     uint16_t id;

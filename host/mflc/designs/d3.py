@@ -59,6 +59,8 @@ _SCHEMA: X.Schema = [
     ("recognition.rotation_axis", "rot_axis", "axis", None, ""),
     ("recognition.travel_axis", "travel_axis", "axis", None, ""),
     ("recognition.state_dims", "state_dims", "int", lambda v: v in (1, 2), "must be 1 or 2"),
+    ("recognition.obstacle_offset_m", "obstacle_offset_m", "num", lambda v: 0 <= v <= 2, "must be in [0, 2]"),
+    ("recognition.field_edges", "field_edges", "bool", None, ""),
     ("learning.alpha", "alpha", "num", lambda v: 0 < v <= 1, "must be in (0, 1]"),
     ("learning.initial_q_goal", "initial_q_goal", "num", _unit, "must be in [0, 1]"),
     ("learning.initial_q_obstacle", "initial_q_obstacle", "num", _unit, "must be in [0, 1]"),
@@ -78,6 +80,8 @@ _SCHEMA: X.Schema = [
     ("schedule.eval_tours", "eval_tours", "int", lambda v: v >= 1, "must be >= 1"),
     ("schedule.max_decisions", "max_decisions", "int", lambda v: v >= 1, "must be >= 1"),
     ("schedule.obstacle_start", "obstacle_start", "str:near|random|map", None, ""),
+    ("rewards.obstacle_reward", "obstacle_reward", "str:clearance|change", None, ""),
+    ("learning.mirror", "mirror", "bool", None, ""),
 ]
 RIG_KEYS = ("plant", "map", "tracker", "filter", "sensors")
 
@@ -168,6 +172,8 @@ class D3(Design):
     def rig_spec(self) -> dict[str, Any]:
         cfg = self.cfg
         spec: dict[str, Any] = {"plant": dict(cfg.plant_overrides), "map": dict(cfg.map)}
+        if cfg.field_edges:
+            spec["sensing"] = {"field_edges": True}
         if cfg.tracker:
             spec["tracker"] = dict(cfg.tracker)
             spec["filter"] = dict(cfg.filter)
@@ -182,6 +188,7 @@ class D3(Design):
                         ("d3_tr", cfg.travel_axis)):
             p[f"{pre}_min"], p[f"{pre}_max"], p[f"{pre}_step"] = (float(v) for v in ax)
         p["d3_state_dims"] = cfg.state_dims
+        p["d3_o_offset"] = cfg.obstacle_offset_m
         p["d3_goal_radius"] = cfg.goal_radius_m
         p["d3_agents"] = 3
         return p
@@ -293,7 +300,8 @@ class D3(Design):
             self._reached = True
         u = L.record_update(self.cfg, agent=k, goal_dist_prev_m=r.goal_dist_prev, goal_dist_m=r.goal_dist,
                             obst_dist_m=r.obst_dist, raw_collision=bool(r.collision), success=bool(e.events & _SUCCESS),
-                            terminal=terminal, ended_by=self._end, phase=self._phase, next_state=int(e.next_state))
+                            terminal=terminal, ended_by=self._end, phase=self._phase, next_state=int(e.next_state),
+                            obst_dist_prev_m=r.obst_dist_prev)
         if u is None:
             return ()
         reward, s_next = u
@@ -301,8 +309,8 @@ class D3(Design):
         self._sources[k] += 1
         if not learn or k > 1:
             return ()
-        L.update(self.cfg, self.table(k), int(e.state), int(e.action), reward, s_next)
-        return ((k, int(e.state), int(e.action)),)
+        done = L.updates(self.cfg, k, self.table(k), int(e.state), int(e.action), reward, s_next)
+        return tuple((k, s, a) for s, a in done)
 
     def end_trial(self, k: int, ended: M.ExperienceMsg | None, plan: TrialPlan, prog: Progress) -> dict[str, Any] | None:
         path = self._path

@@ -71,6 +71,10 @@ class D3Config:
     eval_tours: int
     max_decisions: int
     obstacle_start: str
+    obstacle_reward: str = "clearance"
+    mirror: bool = False
+    obstacle_offset_m: float = 0.0
+    field_edges: bool = False
     map: dict[str, Any] = field(default_factory=dict)
     tracker: dict[str, Any] = field(default_factory=dict)
     filter: dict[str, Any] = field(default_factory=dict)
@@ -119,9 +123,10 @@ def state_of(axis: Axis, dims: int, dist_m: float, bearing_rad: float) -> int:
 
 def recognise(cfg: D3Config, goal_dist_m: float, goal_bearing_rad: float, obst_dist_m: float,
               obst_bearing_rad: float) -> tuple[int, int]:
-    """(goal state, obstacle state) of one HIL_ROBOT frame's SI values."""
+    """(goal state, obstacle state) of one HIL_ROBOT frame's SI values (the obstacle's clearance plus
+    ``recognition.obstacle_offset_m``, the firmware's d3_o_offset)."""
     return (state_of(cfg.goal, cfg.state_dims, goal_dist_m, goal_bearing_rad),
-            state_of(cfg.obst, cfg.state_dims, obst_dist_m, obst_bearing_rad))
+            state_of(cfg.obst, cfg.state_dims, obst_dist_m + cfg.obstacle_offset_m, obst_bearing_rad))
 
 
 # ---------------------------------------------------------------------- decision (eq. 4.7-4.9)
@@ -162,26 +167,37 @@ def goal_reward(cfg: D3Config, d_prev_m: float, d_now_m: float, reached: bool) -
     return float(np.clip((d_prev_m - d_now_m) / cfg.travel_axis[1], -1.0, 1.0))
 
 
-def obstacle_reward(cfg: D3Config, clearance_m: float, collided: bool) -> float:
-    """Obstacle avoidance: -1 at ``contact_clearance_m`` (and closer) rising to +1 at ``safe_clearance_m``; a
-    collision gives ``reward_collision``."""
+def obstacle_reward(cfg: D3Config, clearance_m: float, collided: bool, prev_clearance_m: float | None = None) -> float:
+    """Obstacle avoidance; a collision gives ``reward_collision``. ``rewards.obstacle_reward``:
+
+    * ``"clearance"``: the clearance after the action on a ramp, -1 at ``contact_clearance_m`` (and closer)
+      rising to +1 at ``safe_clearance_m``;
+    * ``"change"``: +1 at ``safe_clearance_m`` and beyond, closer than that the change of the clearance over the
+      action per metre of the longest travel, clipped to [-1, 1] (further from the obstacle positive, closer
+      negative: the goal agent's reward mirrored), so an action that leaves a close obstacle earns more than
+      one that stays or closes in, however close the robot is.
+    """
     if collided:
         return cfg.reward_collision
     c0, c1 = cfg.contact_clearance_m, cfg.safe_clearance_m
+    if cfg.obstacle_reward == "change" and prev_clearance_m is not None:
+        if clearance_m >= c1:
+            return 1.0
+        return float(np.clip((clearance_m - prev_clearance_m) / cfg.travel_axis[1], -1.0, 1.0))
     return float(np.clip(2.0 * (clearance_m - c0) / (c1 - c0) - 1.0, -1.0, 1.0))
 
 
 def agent_reward(cfg: D3Config, agent: int, *, d_prev_m: float, d_now_m: float, reached: bool,
-                 clearance_m: float, collided: bool) -> float:
+                 clearance_m: float, collided: bool, prev_clearance_m: float | None = None) -> float:
     """The reward of the source agent of an executed action."""
     if agent == GOAL:
         return goal_reward(cfg, d_prev_m, d_now_m, reached)
-    return obstacle_reward(cfg, clearance_m, collided)
+    return obstacle_reward(cfg, clearance_m, collided, prev_clearance_m)
 
 
 def record_update(cfg: D3Config, *, agent: int, goal_dist_prev_m: float, goal_dist_m: float, obst_dist_m: float,
                   raw_collision: bool, success: bool, terminal: bool, ended_by: str | None, phase: str,
-                  next_state: int) -> tuple[float, int | None] | None:
+                  next_state: int, obst_dist_prev_m: float | None = None) -> tuple[float, int | None] | None:
     """What one EXPERIENCE record teaches its source agent: ``(reward, next state or None if terminal)``, or None
     when it teaches nothing (the record that follows a goal reached or the decision limit: an action that has
     barely started). ``ended_by`` is why the host ended the trial ("goal", "collision", "decisions", None);
@@ -190,7 +206,7 @@ def record_update(cfg: D3Config, *, agent: int, goal_dist_prev_m: float, goal_di
         return None
     collided = raw_collision or (terminal and ended_by == "collision")
     reward = agent_reward(cfg, agent, d_prev_m=goal_dist_prev_m, d_now_m=goal_dist_m, reached=success,
-                          clearance_m=obst_dist_m, collided=collided)
+                          clearance_m=obst_dist_m, collided=collided, prev_clearance_m=obst_dist_prev_m)
     end = success or terminal or (collided and phase != "eval")
     return reward, None if end else next_state
 
@@ -198,6 +214,37 @@ def record_update(cfg: D3Config, *, agent: int, goal_dist_prev_m: float, goal_di
 def update(cfg: D3Config, q: np.ndarray, s: int, a: int, reward: float, s_next: int | None) -> float:
     """Eq. 4.1 / 4.3 with gamma_n = 1 - Q_n (eq. 4.5-4.6), clipped to [0, 1]."""
     return learning_agent_update(q, s, a, reward, s_next, cfg.alpha)
+
+
+def mirror_state(cfg: D3Config, agent: int, s: int) -> int:
+    """The state of the same situation seen in a mirror (left and right swapped): dims 2 the left offset's index
+    reflected, dims 1 the signed distance's (both state axes are symmetric about 0)."""
+    n = (cfg.goal if agent == GOAL else cfg.obst).n
+    if cfg.state_dims == 1:
+        return n - 1 - s
+    return (s // n) * n + (n - 1 - s % n)
+
+
+def mirror_action(cfg: D3Config, a: int) -> int:
+    """The action of the mirrored situation: the rotation's sign reversed, the same travel."""
+    nt = cfg.travel.n
+    return (cfg.rot.n - 1 - a // nt) * nt + a % nt
+
+
+def updates(cfg: D3Config, agent: int, q: np.ndarray, s: int, a: int, reward: float,
+            s_next: int | None) -> list[tuple[int, int]]:
+    """The entries one record updates, in order: (s, a) by eq. 4.1/4.3, and with ``learning.mirror`` also the
+    mirrored experience (``mirror_state``, ``mirror_action``: the robot's problem is the same with left and
+    right swapped, so the mirrored action from the mirrored state has the same reward and the mirrored outcome),
+    unless it is the same entry."""
+    update(cfg, q, s, a, reward, s_next)
+    done = [(s, a)]
+    if cfg.mirror:
+        ms, ma = mirror_state(cfg, agent, s), mirror_action(cfg, a)
+        if (ms, ma) != (s, a):
+            update(cfg, q, ms, ma, reward, None if s_next is None else mirror_state(cfg, agent, s_next))
+            done.append((ms, ma))
+    return done
 
 
 def initial_tables(cfg: D3Config) -> tuple[np.ndarray, np.ndarray]:
@@ -247,7 +294,8 @@ class Reference:
         return decide(rows, self.agents, self.policy, self.epsilon, self.rng)
 
     def learn(self, agent: int, s: int, a: int, reward: float, s_next: int | None) -> float:
-        return update(self.cfg, self.q[agent], s, a, reward, s_next)
+        updates(self.cfg, agent, self.q[agent], s, a, reward, s_next)
+        return float(self.q[agent][s, a])
 
 
 def q16_of(v_si: float) -> int:

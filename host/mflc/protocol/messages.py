@@ -15,7 +15,7 @@ from typing import ClassVar, NamedTuple
 from mflc.errors import DecodeError, EncodeError
 
 PROTOCOL_VERSION = 2
-SCHEMA_HASH = 0xA099F371
+SCHEMA_HASH = 0x18708804
 MAX_PAYLOAD = 520
 TABLE_CHUNK_SIZE = 512
 TABLE_GRANULE = 32
@@ -1812,6 +1812,7 @@ PARAMS: dict[str, ParamInfo] = {
     "d3_goal_radius": ParamInfo(122, "d3_goal_radius", "q16", 0, 655360, 19661, False, 'D3: EXPERIENCE success bit when goal_dist <= goal_radius [m]'),
     "d3_state_dims": ParamInfo(123, "d3_state_dims", "u32", 1, 2, 1, True, "D3 agent states: 1 signed distances dG, dO (11 / 9 states); 2 the seed's {dX, dY} in the robot frame (forward, left: 121 / 81 states)"),
     "d3_agents": ParamInfo(124, "d3_agents", "u32", 1, 3, 3, False, 'D3 learning agents merged (eq. 4.7): bit0 goal attainment (table 0), bit1 obstacle avoidance (table 1); 1 or 2 = one agent alone (training phases 1 and 2 of seed 4.5), 3 = the compound function'),
+    "d3_o_offset": ParamInfo(125, "d3_o_offset", "q16", 0, 131072, 0, True, "D3 obstacle state: the clearance plus this offset [m] before recognition (one obstacle grid step keeps the obstacle's direction at contact, where the centre cell would lose it)"),
 }
 PARAMS_BY_ID: dict[int, ParamInfo] = {p.id: p for p in PARAMS.values()}
 
