@@ -9,7 +9,13 @@ firmware, no tracker, no filter, and its own random draws. So its figures are no
 whether a change of the method helps, in seconds instead of a quarter of an hour. The judged figures are
 ``tools/d3_maps.py`` on a knowledge trained through the firmware.
 
-Usage: tools/d3_fast.py [--set KEY=VALUE ...] [--seeds 9001-9020] [--runs 1] [--out K.npz]
+Usage: tools/d3_fast.py [--set KEY=VALUE ...] [--seeds 9001-9020] [--runs 1] [--out K.npz] [--knowledge K.npz] [-v]
+
+``--runs N`` trains from the file's seed, seed + 1, ... (the spread between training seeds is large: 65-83 of 100
+for one setting). The CI schedule (150 + 150 episodes, 3 tours) unless ``--set`` says otherwise. Study switches
+that were measured and not kept (docs/STATUS.md): ``--obst-merged`` (the obstacle phase driven by the merger, Q2
+learning every action), ``--ramp0`` (the clearance ramp from 0 instead of -1), ``--tiebreak`` (Q_All ties to the
+larger sum of the agents' values).
 """
 
 from __future__ import annotations
@@ -157,15 +163,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--knowledge", help="evaluate this knowledge instead of training")
     ap.add_argument("--out")
     ap.add_argument("-v", action="store_true")
-    ap.add_argument("--obst-shift", type=float, default=0.0, help="study: obstacle clearance + this before recognition")
     ap.add_argument("--obst-merged", action="store_true", help="study: obstacle phase driven by the merger, Q2 learns every action")
-    ap.add_argument("--walls", action="store_true", help="study: the field's edges count as obstacles for sensing")
     ap.add_argument("--ramp0", action="store_true", help="study: the clearance ramp from 0 (not -1) to 1")
     ap.add_argument("--tiebreak", action="store_true", help="study: Q_All ties to the larger sum of the agents")
     a = ap.parse_args(argv)
     global MERGED, WALLS
     MERGED = a.obst_merged
-    WALLS = a.walls
     if a.ramp0:
         def obstacle_reward(cfg, clearance_m, collided, prev_clearance_m=None):  # noqa: ANN001, ANN202
             if collided:
@@ -192,17 +195,10 @@ def main(argv: list[str] | None = None) -> int:
             return act, k_of[act]
 
         L.decide = decide
-    if a.obst_shift:
-        orig = L.recognise
-
-        def shifted(cfg, gd, gb, oc, ob):  # noqa: ANN001, ANN202
-            return orig(cfg, gd, gb, oc + a.obst_shift, ob)
-
-        L.recognise = shifted
     sets = ["schedule.goal_episodes=150", "schedule.obstacle_episodes=150", "schedule.eval_tours=3"] + a.set
     d = designs.load(designs.find_experiment(a.exp), overrides=sets)
     cfg = d.cfg
-    WALLS = WALLS or cfg.field_edges
+    WALLS = cfg.field_edges
     tot_g = tot_c = tot_n = 0
     for run in range(a.runs):
         t0 = time.perf_counter()

@@ -440,3 +440,46 @@ def test_d3_seed_xy_states(fw):
         prev = (a, k, (sg, so))
         checked += 1
     assert checked >= 20
+
+
+def test_d3_obstacle_offset_keeps_the_direction_at_contact(fw):
+    """d3_o_offset: the obstacle state is recognised from the clearance plus the offset, as mflc.learning.d3
+    recognise does with recognition.obstacle_offset_m; at contact the state still says where the obstacle is."""
+    import math
+
+    fw.set_param("design", 4)
+    fw.set_param("d3_state_dims", 2)
+    fw.set_param("d3_o_offset", 0.5)
+    rng = np.random.default_rng(12)
+    q1 = rng.integers(0, 4097, size=(121, 15)).astype(np.int16)
+    q2 = rng.integers(0, 4097, size=(81, 15)).astype(np.int16)
+    for tid, (t, ax) in enumerate(((q1, D3_G), (q2, D3_O))):
+        st = fw.push_table(tid, t, version=1, disc_hash=disc_hash([ax, ax], [D3_ROT, D3_TR]))
+        assert st.state == M.TableState.READY
+    tick = 0
+    step(fw, robot(tick, 5, 0.3, 1, -0.5, flags=0), M.ActRobotMsg)
+    fw.set_mode(M.Mode.LOCKSTEP, M.Policy.GREEDY)
+    fw.episode(1, target=(3.0, 2.0))
+    prev = None
+    checked = 0
+    seen = set()
+    for gd, gb, od, ob in rng.uniform((0.2, -3.1, 0.0, -3.1), (9.5, 3.1, 0.2, 3.1), size=(40, 4)):
+        gd, gb, od, ob = round(gd, 3), round(gb, 4), round(od, 3), round(ob, 4)
+        g = (gd * math.cos(gb), gd * math.sin(gb))
+        o = ((od + 0.5) * math.cos(ob), (od + 0.5) * math.sin(ob))
+        if not all(_clear_of_boundaries(v, D3_G) for v in g) or not all(_clear_of_boundaries(v, D3_O) for v in o):
+            continue
+        sg = D3_G.index(g[0]) * 11 + D3_G.index(g[1])
+        so = D3_O.index(o[0]) * 9 + D3_O.index(o[1])
+        assert so != 40  # never the centre cell, whatever the direction
+        seen.add(so)
+        tick += 1
+        act, exps = step(fw, robot(tick, gd, gb, od, ob), M.ActRobotMsg)
+        a = int(np.argmax(np.minimum(q1[sg], q2[so])))
+        k = 1 if q2[so, a] < q1[sg, a] else 0
+        if prev is not None:
+            e = exps[0]
+            assert (e.table_id, e.state, e.action) == (prev[1], prev[2][prev[1]], prev[0])
+        prev = (a, k, (sg, so))
+        checked += 1
+    assert checked >= 20 and len(seen) >= 4

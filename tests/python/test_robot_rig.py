@@ -132,3 +132,35 @@ def test_the_filter_beats_the_raw_tracker_on_a_moving_robot() -> None:
     raw, filt = math.sqrt(raw_sq / n), math.sqrt(filt_sq / n)
     print(f"raw tracker RMS {raw * 1000:.1f} mm, filtered {filt * 1000:.1f} mm")
     assert filt < 0.7 * raw
+
+
+def test_mirror_of_a_d3_experience_and_the_field_edge():
+    """learning.mirror: the mirrored state and action of mflc.learning.d3; sensing.field_edges: the field's edge
+    as the nearest obstacle (hil_sim.plants.robot.nearest_obstacle_or_edge)."""
+    import math
+
+    from mflc import designs
+    from mflc.learning import d3 as L
+    from hil_sim.plants.robot import FieldMap, Obstacle, nearest_obstacle_or_edge
+
+    cfg = designs.load(designs.find_experiment("d3_compound_robot")).cfg
+    for dist, bear in ((3.0, 0.7), (0.3, -1.2), (1.1, 2.9)):
+        for agent, ax in ((L.GOAL, cfg.goal), (L.OBSTACLE, cfg.obst)):
+            s = L.state_of(ax, 2, dist, bear)
+            assert L.mirror_state(cfg, agent, s) == L.state_of(ax, 2, dist, -bear)
+    for a in range(cfg.n_actions):
+        rot, tr = cfg.action(a)
+        mrot, mtr = cfg.action(L.mirror_action(cfg, a))
+        assert math.isclose(mrot, -rot, abs_tol=1e-4) and mtr == tr
+    from dataclasses import replace
+
+    q = np.full((cfg.n_states(L.OBSTACLE), cfg.n_actions), 1.0)
+    done = L.updates(replace(cfg, mirror=True), L.OBSTACLE, q, 41, 2, -1.0, None)
+    assert done == [(41, 2), (L.mirror_state(cfg, L.OBSTACLE, 41), L.mirror_action(cfg, 2))]
+    assert q[41, 2] == q[done[1]] < 1.0
+    fm = FieldMap(bounds_m=(-5.0, 5.0, -5.0, 5.0), obstacles=(Obstacle(0.0, 0.0, 0.4),), goals=((3.0, 3.0),),
+                  start_pose=(-4.0, -4.0, 0.0))
+    ob = nearest_obstacle_or_edge((4.5, 1.0, 0.0), fm)
+    assert ob.index == -2 and math.isclose(ob.clearance_m, 0.5 - 0.19) and math.isclose(ob.bearing_rad, 0.0)
+    ob = nearest_obstacle_or_edge((0.0, 1.0, math.pi / 2), fm)
+    assert ob.index == 0 and math.isclose(ob.bearing_rad, math.pi, abs_tol=1e-9)
