@@ -9,6 +9,8 @@
  *     dO = +obst_dist if obst_bearing >= 0, else -obst_dist     (clearances beyond 2 m fall in the edge bins).
  * With d3_state_dims = 2 the states are the seed's {dX, dY} instead: the goal (obstacle) offset in the robot
  * frame, forward = dist * cos(bearing), left = dist * sin(bearing), each on the same axis, s = i_fwd * n + i_left.
+ * The obstacle's dist is its clearance plus d3_o_offset (0 by default; one grid step keeps the obstacle's direction
+ * at contact, where the clearance vector would otherwise fall into the centre cell).
  * A decision is taken on the first running tick after EPISODE start and on every tick whose HIL_ROBOT
  * flags bit0 (previous command done) is set: d3_merge (eq. 4.7-4.9) builds Q_All = min(Q1, Q2) and
  * K per action over the agents d3_agents names (bit n: table n; one agent alone in the training phases);
