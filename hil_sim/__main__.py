@@ -76,16 +76,29 @@ def cmd_cart(args: argparse.Namespace) -> dict:
                 sections[SECTIONS.get(section, str(section))] += 1
 
         if args.realtime:
-            stats = bridge.run_realtime(args.seconds, policy=policy, epsilon=args.epsilon, seed=args.seed,
-                                        callback=lambda _t, act: note(float(bridge.obs[0]), float(bridge.obs[2]),
-                                                                      None if act is None else act.section))  # type: ignore[attr-defined]  # ACT_CART
+            stats = bridge.run_realtime(
+                args.seconds,
+                policy=policy,
+                epsilon=args.epsilon,
+                seed=args.seed,
+                callback=lambda _t, act: note(
+                    float(bridge.obs[0]),
+                    float(bridge.obs[2]),
+                    None if act is None else act.section,  # type: ignore[attr-defined]
+                ),
+            )  # ACT_CART
             summary["link"] = stats.as_dict()
         else:
             fw.set_mode(M.Mode.LOCKSTEP, policy, epsilon=args.epsilon, seed=args.seed)
             ls = bridge.run_lockstep(n, lambda r: note(float(r.obs[0]), float(r.obs[2]), r.act.section))
-            summary["link"] = {"ticks": ls.ticks, "wall_s": round(ls.wall_s, 3),
-                               "steps_per_s": round(ls.steps_per_s), "experiences": ls.experiences,
-                               "failsafe_ticks": ls.failsafe_ticks, "texts": ls.texts}
+            summary["link"] = {
+                "ticks": ls.ticks,
+                "wall_s": round(ls.wall_s, 3),
+                "steps_per_s": round(ls.steps_per_s),
+                "experiences": ls.experiences,
+                "failsafe_ticks": ls.failsafe_ticks,
+                "texts": ls.texts,
+            }
             fw.set_mode(M.Mode.IDLE)
     summary["sim_s"] = round(bridge.ticks_run * 0.01, 2)
     summary["terminated"] = bool(bridge.terminated)
@@ -103,8 +116,12 @@ def cmd_drone(args: argparse.Namespace) -> dict:
     policy = M.Policy(POLICIES[args.policy])
     builtin = args.vehicle == "builtin"
     realtime = args.realtime or not builtin
-    summary: dict = {"firmware": args.firmware, "vehicle": args.vehicle, "mode": "realtime" if realtime else "lockstep",
-                     "goal": list(args.goal)}
+    summary: dict = {
+        "firmware": args.firmware,
+        "vehicle": args.vehicle,
+        "mode": "realtime" if realtime else "lockstep",
+        "goal": list(args.goal),
+    }
     vehicle = None
     if builtin:
         from hil_sim.mavlink_vehicle import MavlinkVehicle
@@ -130,10 +147,15 @@ def cmd_drone(args: argparse.Namespace) -> dict:
             if not realtime:
                 fw.set_mode(M.Mode.LOCKSTEP, policy, epsilon=args.epsilon, seed=args.seed)
                 bridge.set_mode_offboard()
-                st = bridge.run_lockstep(int(round(args.seconds / 0.01)),
-                                         lambda r: note(r.obs.position_ned, r.act), stop_on_terminated=False)
-                summary["link"] = {"ticks": st.ticks, "steps_per_s": round(st.steps_per_s), "experiences": st.experiences,
-                                   "failsafe_ticks": st.failsafe_ticks}
+                st = bridge.run_lockstep(
+                    int(round(args.seconds / 0.01)), lambda r: note(r.obs.position_ned, r.act), stop_on_terminated=False
+                )
+                summary["link"] = {
+                    "ticks": st.ticks,
+                    "steps_per_s": round(st.steps_per_s),
+                    "experiences": st.experiences,
+                    "failsafe_ticks": st.failsafe_ticks,
+                }
                 fw.set_mode(M.Mode.IDLE)
             else:
                 if not builtin:
@@ -154,8 +176,14 @@ def cmd_drone(args: argparse.Namespace) -> dict:
                         seen.add(act.tick)
                     note(pos, act)
 
-                rst = bridge.run_realtime(args.seconds, policy=policy, epsilon=args.epsilon, seed=args.seed,
-                                          callback=rt, restore_mode=M.Mode.IDLE)
+                rst = bridge.run_realtime(
+                    args.seconds,
+                    policy=policy,
+                    epsilon=args.epsilon,
+                    seed=args.seed,
+                    callback=rt,
+                    restore_mode=M.Mode.IDLE,
+                )
                 summary["link"] = rst.as_dict()
             pos = bridge._state_ned()[0]
             bridge.close()
@@ -184,15 +212,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m hil_sim", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("cart", help="the cart-pendulum against the firmware (D1)")
-    c.add_argument("--firmware", default="native",
-                   help="native, qemu, a serial device, a pyserial URL or can:IFACE:CHANNEL (default native)")
+    c.add_argument(
+        "--firmware",
+        default="native",
+        help="native, qemu, a serial device, a pyserial URL or can:IFACE:CHANNEL (default native)",
+    )
     c.add_argument("--seconds", type=float, default=10.0, help="simulated seconds (default 10)")
     c.add_argument("--realtime", action="store_true", help="100 Hz wall clock, firmware in FREE_RUN")
     c.add_argument("--policy", choices=sorted(POLICIES), default="greedy")
     c.add_argument("--epsilon", type=float, default=0.0, help="exploration probability of --policy epsilon")
     c.add_argument("--seed", type=int, default=1, help="firmware PRNG seed")
-    c.add_argument("--noise", type=float, nargs=4, metavar=("X", "XDOT", "THETA", "OMEGA"),
-                   help="sensor noise std per channel (m, m/s, rad, rad/s)")
+    c.add_argument(
+        "--noise",
+        type=float,
+        nargs=4,
+        metavar=("X", "XDOT", "THETA", "OMEGA"),
+        help="sensor noise std per channel (m, m/s, rad, rad/s)",
+    )
     c.add_argument("--noise-seed", type=int, default=0)
     c.add_argument("--x0", type=float, default=0.0, help="start cart position [m]")
     c.add_argument("--theta0", type=float, default=math.pi, help="start pole angle [rad] (pi: hanging)")
@@ -202,11 +238,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     c.add_argument("--json", action="store_true", help="print the summary as JSON")
     d = sub.add_parser("drone", help="the D2 drone through MAVLink: the built-in vehicle or an external SITL")
     d.add_argument("--firmware", default="native", help="as for cart (default native)")
-    d.add_argument("--vehicle", default="builtin",
-                   help="builtin (lockstep unless --realtime) or a pymavlink URL of a PX4/ArduPilot SITL "
-                        "(udpin:0.0.0.0:14540; always real time)")
-    d.add_argument("--mavlink-out", default="udpout:127.0.0.1:14550",
-                   help="where the built-in vehicle sends MAVLink (a ground station may listen; default QGC's port)")
+    d.add_argument(
+        "--vehicle",
+        default="builtin",
+        help="builtin (lockstep unless --realtime) or a pymavlink URL of a PX4/ArduPilot SITL "
+        "(udpin:0.0.0.0:14540; always real time)",
+    )
+    d.add_argument(
+        "--mavlink-out",
+        default="udpout:127.0.0.1:14550",
+        help="where the built-in vehicle sends MAVLink (a ground station may listen; default QGC's port)",
+    )
     d.add_argument("--seconds", type=float, default=30.0)
     d.add_argument("--realtime", action="store_true", help="100 Hz wall clock with the built-in vehicle")
     d.add_argument("--goal", type=float, nargs=2, default=(6.0, 4.0), metavar=("X", "Y"), help="goal [m], NED x, y")

@@ -183,8 +183,13 @@ class _Bridge:
     def close(self) -> None:
         """Releases what the bridge opened (the firmware link belongs to the caller)."""
 
-    def run_lockstep(self, n_ticks: int, callback: Callable[[StepResult], bool | None] | None = None,
-                     *, stop_on_terminated: bool = True) -> LockstepStats:
+    def run_lockstep(
+        self,
+        n_ticks: int,
+        callback: Callable[[StepResult], bool | None] | None = None,
+        *,
+        stop_on_terminated: bool = True,
+    ) -> LockstepStats:
         """Runs ``n_ticks`` lockstep ticks (fewer if the plant terminates, or ``callback(result)`` returns
         True). Returns the figures of the run."""
         t0 = time.perf_counter()
@@ -196,8 +201,10 @@ class _Bridge:
             n += 1
             n_exp += len(r.experiences)
             n_fs += bool(r.info["failsafe"])
-            texts += [t.text.decode(errors="replace") if isinstance(t.text, (bytes, bytearray)) else str(t.text)
-                      for t in r.info["texts"]]
+            texts += [
+                t.text.decode(errors="replace") if isinstance(t.text, (bytes, bytearray)) else str(t.text)
+                for t in r.info["texts"]
+            ]
             stop = callback(r) if callback is not None else None
             if r.info.get("terminated") and stop_on_terminated:
                 terminated = True
@@ -217,10 +224,18 @@ class _Bridge:
     def _rt_arrived(self, act: M.Message) -> None:
         """Sees every actuator frame of a real-time run as it arrives (not only the latest per period)."""
 
-    def run_realtime(self, seconds: float, *, policy: M.Policy = M.Policy.GREEDY, epsilon: float = 0.0,
-                     seed: int = 0, spin_s: float = 0.001, restore_mode: M.Mode = M.Mode.LOCKSTEP,
-                     callback: Callable[[int, M.Message | None], None] | None = None,
-                     sync_age_s: float | None = 0.005) -> RealtimeStats:
+    def run_realtime(
+        self,
+        seconds: float,
+        *,
+        policy: M.Policy = M.Policy.GREEDY,
+        epsilon: float = 0.0,
+        seed: int = 0,
+        spin_s: float = 0.001,
+        restore_mode: M.Mode = M.Mode.LOCKSTEP,
+        callback: Callable[[int, M.Message | None], None] | None = None,
+        sync_age_s: float | None = 0.005,
+    ) -> RealtimeStats:
         """Real-time HIL for ``seconds``: the firmware in FREE_RUN on its own 100 Hz timer, sensor frames at
         100 Hz of wall-clock time, the latest actuator command applied each period. Puts the firmware in
         ``restore_mode`` afterwards. ``callback(tick, latest_act)`` runs once per period (keep it short).
@@ -303,20 +318,34 @@ class _Bridge:
             self.fw.drain((M.HeartbeatMsg,))
             self.fw.set_mode(restore_mode)
             self._sync()
-        texts = [t.text.decode(errors="replace") if isinstance(t.text, (bytes, bytearray)) else str(t.text)
-                 for t in self._take_texts()]
+        texts = [
+            t.text.decode(errors="replace") if isinstance(t.text, (bytes, bytearray)) else str(t.text)
+            for t in self._take_texts()
+        ]
         iv = np.diff(np.asarray(arrivals)) * 1e3 if len(arrivals) > 1 else np.zeros(0)
         jit = np.abs(iv - TICK_S * 1e3)
-        ages = [(first_answer[t] - sent_at[t]) * 1e3 for t in first_answer if t in sent_at and first_answer[t] >= sent_at[t]]
+        ages = [
+            (first_answer[t] - sent_at[t]) * 1e3 for t in first_answer if t in sent_at and first_answer[t] >= sent_at[t]
+        ]
         answered = sum(1 for k in range(n) if ((start_tick + k) & 0xFFFF) in first_answer)
         return RealtimeStats(
-            seconds=n * TICK_S, sent=n, received=received, answered=answered, repeated=repeated,
-            unanswered=n - answered, interval_mean_ms=float(iv.mean()) if iv.size else math.nan,
-            jitter_median_ms=_pct(jit, 50), jitter_p99_ms=_pct(jit, 99),
+            seconds=n * TICK_S,
+            sent=n,
+            received=received,
+            answered=answered,
+            repeated=repeated,
+            unanswered=n - answered,
+            interval_mean_ms=float(iv.mean()) if iv.size else math.nan,
+            jitter_median_ms=_pct(jit, 50),
+            jitter_p99_ms=_pct(jit, 99),
             jitter_max_ms=float(jit.max()) if jit.size else math.nan,
             send_late_median_ms=_pct([s * 1e3 for s in send_late], 50),
             send_late_p99_ms=_pct([s * 1e3 for s in send_late], 99),
-            age_median_ms=_pct(ages, 50), age_p99_ms=_pct(ages, 99), experiences=n_exp, texts=texts)
+            age_median_ms=_pct(ages, 50),
+            age_p99_ms=_pct(ages, 99),
+            experiences=n_exp,
+            texts=texts,
+        )
 
 
 # ====================================================================================================== cart
@@ -338,11 +367,20 @@ class CartBridge(_Bridge):
     sensor_type = M.HilCartMsg
     act_type = M.ActCartMsg
 
-    def __init__(self, plant: CartPendulum, fw: FirmwareClient, sensors: SensorModel | None = None,
-                 heartbeat_every: int = 20, *, start_tick: int = 0) -> None:
+    def __init__(
+        self,
+        plant: CartPendulum,
+        fw: FirmwareClient,
+        sensors: SensorModel | None = None,
+        heartbeat_every: int = 20,
+        *,
+        start_tick: int = 0,
+    ) -> None:
         super().__init__(fw, heartbeat_every, start_tick)
         if sensors is not None and sensors.n_channels != 4:
-            raise ConfigError(f"the cart sensor model needs 4 channels (x, xdot, theta, omega), not {sensors.n_channels}")
+            raise ConfigError(
+                f"the cart sensor model needs 4 channels (x, xdot, theta, omega), not {sensors.n_channels}"
+            )
         self.plant = plant
         self.sensors = sensors
         self.dt_s = plant.params.dt_s
@@ -389,13 +427,29 @@ class CartBridge(_Bridge):
         p = self.plant
         v = p._voltage_v
         volts = t.act.volts_si  # type: ignore[attr-defined]
-        pinfo = {"time_s": p.time_s, "voltage_v": v, "saturated": v != volts, "force_n": p.motor_force(v, t.obs[1]),
-                 "constraint": t.event, "reason": "track" if t.terminated else None, "tip": p.tip_position()}
+        pinfo = {
+            "time_s": p.time_s,
+            "voltage_v": v,
+            "saturated": v != volts,
+            "force_n": p.motor_force(v, t.obs[1]),
+            "constraint": t.event,
+            "reason": "track" if t.terminated else None,
+            "tip": p.tip_position(),
+        }
         flags = t.act.flags  # type: ignore[attr-defined]
-        info = {"tick": t.act.tick, "measured": self.measured, "volts": volts,  # type: ignore[attr-defined]
-                "section": t.act.section, "flags": flags,  # type: ignore[attr-defined]
-                "failsafe": bool(flags & _CART_FAILSAFE), "heartbeat": self._hb_sent, "texts": self._take_texts(),
-                "terminated": t.terminated, "truncated": False, "plant": pinfo}
+        info = {
+            "tick": t.act.tick,  # type: ignore[attr-defined]
+            "measured": self.measured,
+            "volts": volts,  # type: ignore[attr-defined]
+            "section": t.act.section,  # type: ignore[attr-defined]
+            "flags": flags,  # type: ignore[attr-defined]
+            "failsafe": bool(flags & _CART_FAILSAFE),
+            "heartbeat": self._hb_sent,
+            "texts": self._take_texts(),
+            "terminated": t.terminated,
+            "truncated": False,
+            "plant": pinfo,
+        }
         return StepResult(np.asarray(t.obs), t.act, t.experiences, info)
 
     def _rt_sensor_msg(self, tick: int) -> M.Message:
@@ -436,7 +490,12 @@ class TrackingErrors:
     raw_sq_m2: float = 0.0
     filtered_sq_m2: float = 0.0
 
-    def add(self, true_pose: Sequence[float] | np.ndarray, raw: Sequence[float] | np.ndarray, filtered: Sequence[float] | np.ndarray) -> None:
+    def add(
+        self,
+        true_pose: Sequence[float] | np.ndarray,
+        raw: Sequence[float] | np.ndarray,
+        filtered: Sequence[float] | np.ndarray,
+    ) -> None:
         self.n += 1
         self.raw_sq_m2 += (raw[0] - true_pose[0]) ** 2 + (raw[1] - true_pose[1]) ** 2
         self.filtered_sq_m2 += (filtered[0] - true_pose[0]) ** 2 + (filtered[1] - true_pose[1]) ** 2
@@ -445,10 +504,11 @@ class TrackingErrors:
         """RMS position errors, m (raw tracker held between frames, and filtered)."""
         if self.n == 0:
             return {"ticks": 0, "raw_rms_m": math.nan, "filtered_rms_m": math.nan}
-        return {"ticks": self.n, "raw_rms_m": math.sqrt(self.raw_sq_m2 / self.n),
-                "filtered_rms_m": math.sqrt(self.filtered_sq_m2 / self.n)}
-
-
+        return {
+            "ticks": self.n,
+            "raw_rms_m": math.sqrt(self.raw_sq_m2 / self.n),
+            "filtered_rms_m": math.sqrt(self.filtered_sq_m2 / self.n),
+        }
 
 
 class RobotBridge(_Bridge):
@@ -472,10 +532,19 @@ class RobotBridge(_Bridge):
 
     kind = "robot"
 
-    def __init__(self, plant: MobileRobot, fw: FirmwareClient, goal: Sequence[float],
-                 sensors: SensorModel | None = None, heartbeat_every: int = 20, *, start_tick: int = 0,
-                 tracker: ExternalTracker | None = None, pose_filter: PoseFilter | None = None,
-                 field_edges: bool = False) -> None:
+    def __init__(
+        self,
+        plant: MobileRobot,
+        fw: FirmwareClient,
+        goal: Sequence[float],
+        sensors: SensorModel | None = None,
+        heartbeat_every: int = 20,
+        *,
+        start_tick: int = 0,
+        tracker: ExternalTracker | None = None,
+        pose_filter: PoseFilter | None = None,
+        field_edges: bool = False,
+    ) -> None:
         super().__init__(fw, heartbeat_every, start_tick)
         self.field_edges = field_edges  # the field's edge counts as an obstacle in HIL_ROBOT's nearest obstacle
         if sensors is not None and sensors.n_channels != 3:
@@ -520,8 +589,12 @@ class RobotBridge(_Bridge):
         pose over every tick sent, and the tracker's frames (taken, dropped)."""
         out: dict[str, Any] = dict(self.track_err.rms())
         if self.tracker is not None:
-            out.update(frames=self.tracker.frames, dropped=self.tracker.dropped,
-                       rate_hz=self.tracker.params.rate_hz, latency_s=self.tracker.params.latency_s)
+            out.update(
+                frames=self.tracker.frames,
+                dropped=self.tracker.dropped,
+                rate_hz=self.tracker.params.rate_hz,
+                latency_s=self.tracker.params.latency_s,
+            )
         return out
 
     def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None) -> tuple[float, ...]:
@@ -536,8 +609,17 @@ class RobotBridge(_Bridge):
         with_obstacles = bool(opts.pop("obstacles", True))
         near = opts.pop("near_obstacle_m", None)
         fm = self.field_map
-        self.plant.field = fm if with_obstacles else FieldMap(bounds_m=fm.bounds_m, obstacles=(), goals=fm.goals,
-                                                              start_pose=fm.start_pose, goal_radius_m=fm.goal_radius_m)
+        self.plant.field = (
+            fm
+            if with_obstacles
+            else FieldMap(
+                bounds_m=fm.bounds_m,
+                obstacles=(),
+                goals=fm.goals,
+                start_pose=fm.start_pose,
+                goal_radius_m=fm.goal_radius_m,
+            )
+        )
         o, _ = self.plant.reset(seed=seed, options=opts)
         if near is not None and opts.get("random_start") and self.plant.field.obstacles:
             # a seeded random free pose within ``near`` (clearance, m) of an obstacle: draw again until one is
@@ -568,8 +650,17 @@ class RobotBridge(_Bridge):
         flags = (_ROBOT_DONE if self.command is None else 0) | (_ROBOT_COLLISION if self.collision else 0)
         # no obstacle (or one beyond the frame's range): as far as the frame can say
         clearance = min(max(ob.clearance_m, 0.0), OBSTACLE_FAR_M)
-        return M.HilRobotMsg.from_si(self.tick_no & 0xFFFF, pose[0], pose[1], pose[2], distance_to(pose, self.goal),
-                                     bearing_to(pose, self.goal), clearance, ob.bearing_rad, flags)
+        return M.HilRobotMsg.from_si(
+            self.tick_no & 0xFFFF,
+            pose[0],
+            pose[1],
+            pose[2],
+            distance_to(pose, self.goal),
+            bearing_to(pose, self.goal),
+            clearance,
+            ob.bearing_rad,
+            flags,
+        )
 
     def _speed(self, remaining: float, v_max: float, a_max: float) -> float:
         """Speed command for this tick: the fastest v from which the robot still stops within `remaining`,
@@ -639,19 +730,29 @@ class RobotBridge(_Bridge):
         if not apply:
             return Tick(act, exps, tuple(float(v) for v in self.obs), None, self.terminated)
         self._apply(act)  # type: ignore[arg-type]
-        return Tick(act, exps, tuple(float(v) for v in self.obs), "collision" if self.collision else None,
-                    self.terminated)
+        return Tick(
+            act, exps, tuple(float(v) for v in self.obs), "collision" if self.collision else None, self.terminated
+        )
 
     def step(self) -> StepResult:
         msg = self.hil_frame()
         hb = self._heartbeat_if_due()
         act, exps = self.fw.step_hil(msg, M.ActRobotMsg)
         pinfo = self._apply(act)  # type: ignore[arg-type]
-        info = {"tick": act.tick, "measured": msg, "rotation": act.rotation_si, "travel": act.travel_si,  # type: ignore[attr-defined]
-                "flags": act.flags, "failsafe": bool(act.flags & _ROBOT_FAILSAFE),  # type: ignore[attr-defined]
-                "new_command": bool(act.flags & _ROBOT_NEW),  # type: ignore[attr-defined]
-                "heartbeat": hb, "texts": self._take_texts(), "terminated": self.terminated,
-                "truncated": pinfo["truncated"], "plant": pinfo}
+        info = {
+            "tick": act.tick,  # type: ignore[attr-defined]
+            "measured": msg,
+            "rotation": act.rotation_si,  # type: ignore[attr-defined]
+            "travel": act.travel_si,  # type: ignore[attr-defined]
+            "flags": act.flags,  # type: ignore[attr-defined]
+            "failsafe": bool(act.flags & _ROBOT_FAILSAFE),  # type: ignore[attr-defined]
+            "new_command": bool(act.flags & _ROBOT_NEW),  # type: ignore[attr-defined]
+            "heartbeat": hb,
+            "texts": self._take_texts(),
+            "terminated": self.terminated,
+            "truncated": pinfo["truncated"],
+            "plant": pinfo,
+        }
         self.tick_no += 1
         self.ticks_run += 1
         return StepResult(self.obs, act, exps, info)
@@ -670,16 +771,21 @@ class RobotBridge(_Bridge):
         elif act is None:
             act = M.ActRobotMsg(tick=0, rotation=0, travel=0, flags=0)
         else:  # the latest frame again, or one that repeats the command: not a new command
-            act = M.ActRobotMsg(tick=act.tick, rotation=act.rotation, travel=act.travel,  # type: ignore[attr-defined]
-                                flags=act.flags & ~_ROBOT_NEW)  # type: ignore[attr-defined]
+            act = M.ActRobotMsg(
+                tick=act.tick,  # type: ignore[attr-defined]
+                rotation=act.rotation,  # type: ignore[attr-defined]
+                travel=act.travel,  # type: ignore[attr-defined]
+                flags=act.flags & ~_ROBOT_NEW,  # type: ignore[attr-defined]
+            )  # type: ignore[attr-defined]
         self._apply(act)  # type: ignore[arg-type]
 
 
 # ====================================================================================================== drone
 
 
-def enu_from_ned(pos: Sequence[float], vel: Sequence[float], att: Sequence[float]
-                 ) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
+def enu_from_ned(
+    pos: Sequence[float], vel: Sequence[float], att: Sequence[float]
+) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
     """MAVLink local NED position/velocity and FRD Euler attitude -> the HIL_DRONE frame: x east, y north,
     z up, and the attitude of the FLU body in ENU (roll as FRD, pitch negated: positive = nose down,
     yaw = pi/2 - NED yaw, counter-clockwise from east), as ROS REP 103 / MAVROS convert it."""
@@ -699,8 +805,12 @@ def _quat_from_euler(roll: float, pitch: float, yaw: float) -> list[float]:
     cr, sr = math.cos(roll / 2), math.sin(roll / 2)
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
     cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy]
+    return [
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ]
 
 
 class DroneBridge(_Bridge):
@@ -729,10 +839,22 @@ class DroneBridge(_Bridge):
     sensor_type = M.HilDroneMsg
     act_type = M.ActDroneMsg
 
-    def __init__(self, vehicle: Any, fw: FirmwareClient, sensors: SensorModel | None = None,
-                 heartbeat_every: int = 20, *, start_tick: int = 0, hold_altitude_m: float = 1.0,
-                 hover_thrust: float = 0.5, system_id: int = 255, component_id: int = 190,
-                 connect_timeout_s: float = 30.0, frame: str = "ned", thrust: str = "hold") -> None:
+    def __init__(
+        self,
+        vehicle: Any,
+        fw: FirmwareClient,
+        sensors: SensorModel | None = None,
+        heartbeat_every: int = 20,
+        *,
+        start_tick: int = 0,
+        hold_altitude_m: float = 1.0,
+        hover_thrust: float = 0.5,
+        system_id: int = 255,
+        component_id: int = 190,
+        connect_timeout_s: float = 30.0,
+        frame: str = "ned",
+        thrust: str = "hold",
+    ) -> None:
         super().__init__(fw, heartbeat_every, start_tick)
         from pymavlink.dialects.v20 import common as mavlink2
 
@@ -757,13 +879,16 @@ class DroneBridge(_Bridge):
             self.conn = mavutil.mavlink_connection(vehicle, source_system=system_id, source_component=component_id)
             hb = self.conn.wait_heartbeat(timeout=connect_timeout_s)
             if hb is None:
-                raise LinkTimeoutError(f"no MAVLink HEARTBEAT on {vehicle!r} within {connect_timeout_s} s "
-                                       "(is the SITL running and sending to this port?)")
+                raise LinkTimeoutError(
+                    f"no MAVLink HEARTBEAT on {vehicle!r} within {connect_timeout_s} s "
+                    "(is the SITL running and sending to this port?)"
+                )
             self.target = (self.conn.target_system, self.conn.target_component or 1)
             self.autopilot = hb.autopilot
             for mid in (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE):
-                self.conn.mav.command_long_send(*self.target, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid,
-                                                int(TICK_S * 1e6), 0, 0, 0, 0, 0)
+                self.conn.mav.command_long_send(
+                    *self.target, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, int(TICK_S * 1e6), 0, 0, 0, 0, 0
+                )
             self._state = {"pos": (0.0, 0.0, 0.0), "vel": (0.0, 0.0, 0.0), "att": (0.0, 0.0, 0.0)}
             self._have: set[int] = set()
         else:
@@ -795,8 +920,11 @@ class DroneBridge(_Bridge):
             att = act.att_si
             roll, pitch, yaw = ned_from_enu(att) if self.frame == "enu" else att
             hover = act.thrust_si if act.thrust else self.hover_thrust
-        mask = mv.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE | mv.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE \
+        mask = (
+            mv.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+            | mv.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
             | mv.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+        )
         thrust = hover
         if self.thrust_mode == "hold" or act is None:
             if self.conn is None:
@@ -804,8 +932,9 @@ class DroneBridge(_Bridge):
             else:
                 thrust = self._altitude_hold_thrust(hover)
         t_ms = int((self.vehicle.time_s if self.vehicle is not None else time.monotonic()) * 1000) & 0xFFFFFFFF
-        return mv.MAVLink_set_attitude_target_message(t_ms, self.target[0], self.target[1], mask,
-                                                      _quat_from_euler(roll, pitch, yaw), 0.0, 0.0, 0.0, thrust)
+        return mv.MAVLink_set_attitude_target_message(
+            t_ms, self.target[0], self.target[1], mask, _quat_from_euler(roll, pitch, yaw), 0.0, 0.0, 0.0, thrust
+        )
 
     def _ned_yaw(self) -> float:
         if self.vehicle is not None:
@@ -829,13 +958,19 @@ class DroneBridge(_Bridge):
             p1, p2 = mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4  # GUIDED
         else:
             p1, p2 = mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6  # PX4 main mode OFFBOARD
-        self._send(mv.MAVLink_command_long_message(self.target[0], self.target[1], mv.MAV_CMD_DO_SET_MODE, 0,
-                                                   p1, p2, 0, 0, 0, 0, 0))
+        self._send(
+            mv.MAVLink_command_long_message(
+                self.target[0], self.target[1], mv.MAV_CMD_DO_SET_MODE, 0, p1, p2, 0, 0, 0, 0, 0
+            )
+        )
 
     def arm(self) -> None:
         mv = self._mav2
-        self._send(mv.MAVLink_command_long_message(self.target[0], self.target[1],
-                                                   mv.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+        self._send(
+            mv.MAVLink_command_long_message(
+                self.target[0], self.target[1], mv.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+            )
+        )
 
     # ------------------------------------------------------------------ MAVLink in
     def _read_external(self) -> None:
@@ -883,10 +1018,20 @@ class DroneBridge(_Bridge):
         self.setpoints_sent += 1
         self.pose = self.vehicle.step()
         self.terminated = bool(self.pose.collision or self.pose.out_of_range)
-        info = {"tick": act.tick, "measured": msg, "att": act.att_si, "thrust": act.thrust_si,  # type: ignore[attr-defined]
-                "flags": act.flags, "failsafe": bool(act.flags & _DRONE_FAILSAFE),  # type: ignore[attr-defined]
-                "heartbeat": hb, "texts": self._take_texts(), "terminated": self.terminated, "truncated": False,
-                "mode": self.pose.mode, "pose": self.pose}
+        info = {
+            "tick": act.tick,  # type: ignore[attr-defined]
+            "measured": msg,
+            "att": act.att_si,  # type: ignore[attr-defined]
+            "thrust": act.thrust_si,  # type: ignore[attr-defined]
+            "flags": act.flags,  # type: ignore[attr-defined]
+            "failsafe": bool(act.flags & _DRONE_FAILSAFE),  # type: ignore[attr-defined]
+            "heartbeat": hb,
+            "texts": self._take_texts(),
+            "terminated": self.terminated,
+            "truncated": False,
+            "mode": self.pose.mode,
+            "pose": self.pose,
+        }
         self.tick_no += 1
         self.ticks_run += 1
         return StepResult(self.pose, act, exps, info)
@@ -929,10 +1074,20 @@ class DroneRig(DroneBridge):
     kind = "drone"
     vehicle: MavlinkVehicle  # always the built-in vehicle (DroneBridge's is None for an external SITL)
 
-    def __init__(self, vehicle: Any, fw: FirmwareClient, *, obstacles: Sequence[Sequence[float]] = (),
-                 bounds_m: float = 10.0, body_radius_m: float = 0.265, transport: str = "inproc",
-                 udp_port: int = 0, sensors: SensorModel | None = None, heartbeat_every: int = 20,
-                 timeout_s: float = 5.0) -> None:
+    def __init__(
+        self,
+        vehicle: Any,
+        fw: FirmwareClient,
+        *,
+        obstacles: Sequence[Sequence[float]] = (),
+        bounds_m: float = 10.0,
+        body_radius_m: float = 0.265,
+        transport: str = "inproc",
+        udp_port: int = 0,
+        sensors: SensorModel | None = None,
+        heartbeat_every: int = 20,
+        timeout_s: float = 5.0,
+    ) -> None:
         if transport not in ("inproc", "udp"):
             raise ConfigError(f"rig.mavlink.transport: must be 'inproc' or 'udp', not {transport!r}")
         super().__init__(vehicle, fw, sensors, heartbeat_every)
@@ -948,8 +1103,9 @@ class DroneRig(DroneBridge):
         if transport == "udp":
             from pymavlink import mavutil
 
-            self._udp = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", source_system=255,
-                                                   source_component=190)
+            self._udp = mavutil.mavlink_connection(
+                f"udpin:127.0.0.1:{udp_port}", source_system=255, source_component=190
+            )
             for mid in (self._mav2.MAVLINK_MSG_ID_ATTITUDE, self._mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
                 vehicle.set_message_interval(mid, TICK_S)
             vehicle.send_telemetry_now()  # the first datagram tells the listening side where the vehicle is
@@ -980,8 +1136,10 @@ class DroneRig(DroneBridge):
                 return
             left = give_up - time.monotonic()
             if left <= 0:
-                raise LinkTimeoutError(f"no ATTITUDE + LOCAL_POSITION_NED of t = {t_ms} ms from the vehicle over UDP "
-                                       f"within {self.timeout_s} s")
+                raise LinkTimeoutError(
+                    f"no ATTITUDE + LOCAL_POSITION_NED of t = {t_ms} ms from the vehicle over UDP "
+                    f"within {self.timeout_s} s"
+                )
             m = self._udp.recv_match(type=["ATTITUDE", "LOCAL_POSITION_NED"], blocking=True, timeout=min(left, 0.5))
             if m is not None:
                 self.frames_in += 1
@@ -1065,8 +1223,11 @@ class DroneRig(DroneBridge):
         from .mavlink_vehicle import _DEFAULT_STREAMS
 
         own = (self._mav2.MAVLINK_MSG_ID_ATTITUDE, self._mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
-        streams = {mid: iv for mid, iv in _DEFAULT_STREAMS.items()
-                   if mid != self._mav2.MAVLINK_MSG_ID_HEARTBEAT and not (self._udp is not None and mid in own)}
+        streams = {
+            mid: iv
+            for mid, iv in _DEFAULT_STREAMS.items()
+            if mid != self._mav2.MAVLINK_MSG_ID_HEARTBEAT and not (self._udp is not None and mid in own)
+        }
         self.last_event = None
         if gcs_streams:
             for mid, iv in streams.items():

@@ -31,8 +31,16 @@ from .plants.robot import FieldMap, Obstacle
 __all__ = ["GENERATOR_DEFAULTS", "astar", "check_map", "generate_map", "map_from_spec", "occupancy"]
 
 GENERATOR_DEFAULTS: dict[str, Any] = {
-    "n_obstacles": 6, "r_min_m": 0.3, "r_max_m": 0.5, "min_gap_m": 0.8, "n_goals": 5, "goal_clearance_m": 0.6,
-    "goal_spacing_m": 2.0, "size_m": [10.0, 10.0], "start_pose": [-4.0, -4.0, 0.0], "goal_radius_m": 0.3,
+    "n_obstacles": 6,
+    "r_min_m": 0.3,
+    "r_max_m": 0.5,
+    "min_gap_m": 0.8,
+    "n_goals": 5,
+    "goal_clearance_m": 0.6,
+    "goal_spacing_m": 2.0,
+    "size_m": [10.0, 10.0],
+    "start_pose": [-4.0, -4.0, 0.0],
+    "goal_radius_m": 0.3,
 }
 GRID_M = 0.1  #: A* cell size
 
@@ -44,7 +52,9 @@ def occupancy(fmap: FieldMap, body_radius_m: float, cell_m: float = GRID_M) -> t
     xs = x0 + (np.arange(nx) + 0.5) * cell_m
     ys = y0 + (np.arange(ny) + 0.5) * cell_m
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
-    blocked = (gx < x0 + body_radius_m) | (gx > x1 - body_radius_m) | (gy < y0 + body_radius_m) | (gy > y1 - body_radius_m)
+    blocked = (
+        (gx < x0 + body_radius_m) | (gx > x1 - body_radius_m) | (gy < y0 + body_radius_m) | (gy > y1 - body_radius_m)
+    )
     for o in fmap.obstacles:
         blocked |= np.hypot(gx - o.x_m, gy - o.y_m) <= o.r_m + body_radius_m
     return blocked, x0, y0
@@ -103,24 +113,33 @@ def check_map(fmap: FieldMap, body_radius_m: float = 0.19, where: str = "map") -
                 raise PlantConfigError(f"{where}: obstacles {i} and {j} overlap ({a} and {b})")
     if not fmap.goals:
         raise PlantConfigError(f"{where}: no goals")
-    points = [("start", (fmap.start_pose[0], fmap.start_pose[1]))] + [(f"goal {i}", g) for i, g in enumerate(fmap.goals)]
+    points = [("start", (fmap.start_pose[0], fmap.start_pose[1]))] + [
+        (f"goal {i}", g) for i, g in enumerate(fmap.goals)
+    ]
     for name, (x, y) in points:
         if not fmap.inside(x, y):
             raise PlantConfigError(f"{where}: {name} ({x:g}, {y:g}) is outside the field {list(fmap.bounds_m)}")
         for j, o in enumerate(obs):
             if math.hypot(x - o.x_m, y - o.y_m) <= o.r_m + body_radius_m:
-                raise PlantConfigError(f"{where}: {name} ({x:g}, {y:g}) is inside obstacle {j} (grown by the robot's "
-                                       f"body radius {body_radius_m} m)")
+                raise PlantConfigError(
+                    f"{where}: {name} ({x:g}, {y:g}) is inside obstacle {j} (grown by the robot's "
+                    f"body radius {body_radius_m} m)"
+                )
     blocked, x0, y0 = occupancy(fmap, body_radius_m)
 
     def cell(p: tuple[float, float]) -> tuple[int, int]:
-        return (min(int((p[0] - x0) / GRID_M), blocked.shape[0] - 1), min(int((p[1] - y0) / GRID_M), blocked.shape[1] - 1))
+        return (
+            min(int((p[0] - x0) / GRID_M), blocked.shape[0] - 1),
+            min(int((p[1] - y0) / GRID_M), blocked.shape[1] - 1),
+        )
 
     prev_name, prev = points[0]
     for name, p in points[1:]:
         if astar(blocked, cell(prev), cell(p)) is None:
-            raise PlantConfigError(f"{where}: {name} ({p[0]:g}, {p[1]:g}) cannot be reached from the {prev_name} "
-                                   "(no path for the robot's body, A* on a 0.1 m grid)")
+            raise PlantConfigError(
+                f"{where}: {name} ({p[0]:g}, {p[1]:g}) cannot be reached from the {prev_name} "
+                "(no path for the robot's body, A* on a 0.1 m grid)"
+            )
         prev_name, prev = name, p
 
 
@@ -128,7 +147,9 @@ def generate_map(seed: int, body_radius_m: float = 0.19, **kw: Any) -> FieldMap:
     """The map of a generator seed (module docstring); PlantConfigError for an unknown key or no valid map."""
     bad = sorted(set(kw) - set(GENERATOR_DEFAULTS))
     if bad:
-        raise PlantConfigError(f"map.generate: unknown key(s) {', '.join(bad)} (known: seed, {', '.join(GENERATOR_DEFAULTS)})")
+        raise PlantConfigError(
+            f"map.generate: unknown key(s) {', '.join(bad)} (known: seed, {', '.join(GENERATOR_DEFAULTS)})"
+        )
     c = {**GENERATOR_DEFAULTS, **kw}
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise PlantConfigError(f"map.generate.seed: must be an integer >= 0, got {seed!r}")
@@ -166,15 +187,21 @@ def generate_map(seed: int, body_radius_m: float = 0.19, **kw: Any) -> FieldMap:
                 goals.append((x, y))
         if len(obs) < c["n_obstacles"] or len(goals) < c["n_goals"]:
             continue
-        fmap = FieldMap(bounds_m=bounds, obstacles=tuple(obs), goals=tuple(goals), start_pose=start,  # type: ignore[arg-type]
-                        goal_radius_m=float(c["goal_radius_m"]))
+        fmap = FieldMap(
+            bounds_m=bounds,
+            obstacles=tuple(obs),
+            goals=tuple(goals),
+            start_pose=start,  # type: ignore[arg-type]
+            goal_radius_m=float(c["goal_radius_m"]),
+        )
         try:
             check_map(fmap, body_radius_m, f"generated map {seed}")
         except PlantConfigError:
             continue
         return fmap
-    raise PlantConfigError(f"map.generate: no valid map with these settings from seed {seed} (too many obstacles "
-                           "or goals for the field?)")
+    raise PlantConfigError(
+        f"map.generate: no valid map with these settings from seed {seed} (too many obstacles or goals for the field?)"
+    )
 
 
 def map_from_spec(spec: Mapping[str, Any], body_radius_m: float = 0.19) -> FieldMap:

@@ -76,8 +76,15 @@ class FlightMode(enum.Enum):
     @classmethod
     def from_px4(cls, main: int, sub: int) -> "FlightMode | None":
         if main == 4:
-            sub_map = {0: cls.HOLD, 1: cls.HOLD, 2: cls.TAKEOFF, 3: cls.HOLD, 5: cls.RTL, 6: cls.LAND,
-                       9: cls.LAND}  # 1 READY and 9 PRECLAND are mapped to their closest kin
+            sub_map = {
+                0: cls.HOLD,
+                1: cls.HOLD,
+                2: cls.TAKEOFF,
+                3: cls.HOLD,
+                5: cls.RTL,
+                6: cls.LAND,
+                9: cls.LAND,
+            }  # 1 READY and 9 PRECLAND are mapped to their closest kin
             return sub_map.get(sub)
         return {1: cls.MANUAL, 2: cls.ALTCTL, 3: cls.POSCTL, 6: cls.OFFBOARD, 7: cls.STABILIZED}.get(main)
 
@@ -104,8 +111,14 @@ class VehiclePose:
 # parameters: (name, MAV_PARAM_TYPE, default, unit/meaning); a few act on the simulation (see docs)
 _R32 = M.MAV_PARAM_TYPE_REAL32
 _I32 = M.MAV_PARAM_TYPE_INT32
-_INT_TYPES = {M.MAV_PARAM_TYPE_UINT8, M.MAV_PARAM_TYPE_INT8, M.MAV_PARAM_TYPE_UINT16,
-              M.MAV_PARAM_TYPE_INT16, M.MAV_PARAM_TYPE_UINT32, M.MAV_PARAM_TYPE_INT32}
+_INT_TYPES = {
+    M.MAV_PARAM_TYPE_UINT8,
+    M.MAV_PARAM_TYPE_INT8,
+    M.MAV_PARAM_TYPE_UINT16,
+    M.MAV_PARAM_TYPE_INT16,
+    M.MAV_PARAM_TYPE_UINT32,
+    M.MAV_PARAM_TYPE_INT32,
+}
 
 
 def _default_params(plant: QuadrotorParams, system_id: int) -> list[tuple[str, int, float]]:
@@ -160,13 +173,21 @@ _DEFAULT_STREAMS = {
 }
 _ON_REQUEST_ONLY = {M.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
 
-_SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-            | M.MAV_SYS_STATUS_SENSOR_3D_MAG | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-            | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-            | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION
-            | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-            | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_AHRS
-            | M.MAV_SYS_STATUS_SENSOR_BATTERY)
+_SENSORS = (
+    M.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | M.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | M.MAV_SYS_STATUS_SENSOR_GPS
+    | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | M.MAV_SYS_STATUS_AHRS
+    | M.MAV_SYS_STATUS_SENSOR_BATTERY
+)
 _PREARM = M.MAV_SYS_STATUS_PREARM_CHECK
 
 # MAVLink FTP (opcodes and errors of the FTP microservice)
@@ -182,8 +203,9 @@ class _Link:
     def __init__(self, url: str, system_id: int, component_id: int, index: int) -> None:
         self.url = url
         try:
-            self.conn = mavutil.mavlink_connection(url, source_system=system_id,
-                                                   source_component=component_id, autoreconnect=True)
+            self.conn = mavutil.mavlink_connection(
+                url, source_system=system_id, source_component=component_id, autoreconnect=True
+            )
         except Exception as e:  # pymavlink raises bare OSError/ValueError/SerialException
             raise LinkError(f"cannot open MAVLink connection {url!r}: {e}") from e
         self.mav = mavlink2.MAVLink(self.conn, srcSystem=system_id, srcComponent=component_id)
@@ -242,11 +264,19 @@ class MavlinkVehicle:
         for a lockstep driver running far faster than real time that reads :meth:`pose` instead.
     """
 
-    def __init__(self, plant: Quadrotor | None = None,
-                 connection: str | Sequence[str] = "udpout:127.0.0.1:14540", system_id: int = 1,
-                 component_id: int = 1, *, home: tuple[float, float, float] = DEFAULT_HOME,
-                 signing_key: bytes | None = None, allow_unsigned: bool = False,
-                 start_on_ground: bool = True, streams: bool = True) -> None:
+    def __init__(
+        self,
+        plant: Quadrotor | None = None,
+        connection: str | Sequence[str] = "udpout:127.0.0.1:14540",
+        system_id: int = 1,
+        component_id: int = 1,
+        *,
+        home: tuple[float, float, float] = DEFAULT_HOME,
+        signing_key: bytes | None = None,
+        allow_unsigned: bool = False,
+        start_on_ground: bool = True,
+        streams: bool = True,
+    ) -> None:
         if not (1 <= system_id <= 255 and 1 <= component_id <= 255):
             raise ConfigError("system_id and component_id must be 1..255")
         self.plant = plant if plant is not None else Quadrotor(bounds_m=math.inf)
@@ -309,12 +339,19 @@ class MavlinkVehicle:
             p = self.plant
             rates = p.body_rates
             return VehiclePose(
-                time_s=self._clock, position_ned=(p.x, p.y, p.z), velocity_ned=(p.vx, p.vy, p.vz),
-                attitude=(p.roll, p.pitch, p.yaw), body_rates=(float(rates[0]), float(rates[1]), float(rates[2])),
-                altitude_m=p.altitude_m, armed=self.armed, mode=self.mode.name,
-                landed_state=self._landed_state(), on_ground=p.on_ground,
+                time_s=self._clock,
+                position_ned=(p.x, p.y, p.z),
+                velocity_ned=(p.vx, p.vy, p.vz),
+                attitude=(p.roll, p.pitch, p.yaw),
+                body_rates=(float(rates[0]), float(rates[1]), float(rates[2])),
+                altitude_m=p.altitude_m,
+                armed=self.armed,
+                mode=self.mode.name,
+                landed_state=self._landed_state(),
+                on_ground=p.on_ground,
                 collision=bool(self.last_info.get("collision", False)),
-                out_of_range=bool(self.last_info.get("out_of_range", False)))
+                out_of_range=bool(self.last_info.get("out_of_range", False)),
+            )
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> VehiclePose:
         """Start a new episode: reset the plant (``Quadrotor.reset`` options, e.g. ``position``,
@@ -466,8 +503,13 @@ class MavlinkVehicle:
         """Offboard attitude set point [rad]; ``thrust`` None holds the altitude (stand-in extension)."""
         with self._lock:
             prev_alt = self._sp.get("alt") if self._sp.get("kind") == "attitude" else None
-            self._sp = {"kind": "attitude", "att": (roll, pitch, yaw), "rates": None, "thrust": thrust,
-                        "alt": self.plant.altitude_m if prev_alt is None else prev_alt}
+            self._sp = {
+                "kind": "attitude",
+                "att": (roll, pitch, yaw),
+                "rates": None,
+                "thrust": thrust,
+                "alt": self.plant.altitude_m if prev_alt is None else prev_alt,
+            }
             self._sp_time = self._clock
 
     def set_message_interval(self, msg_id: int, interval_s: float | None) -> None:
@@ -514,8 +556,7 @@ class MavlinkVehicle:
             if p.on_ground:
                 action = {"roll": 0.0, "pitch": 0.0, "yaw": p.yaw, "thrust": 0.0}
             else:
-                self._alt_sp = max(min(self._alt_sp, p.altitude_m + 0.5)
-                                   - self._param("MPC_LAND_SPEED") * dt, -1.0)
+                self._alt_sp = max(min(self._alt_sp, p.altitude_m + 0.5) - self._param("MPC_LAND_SPEED") * dt, -1.0)
                 action = self._position_action(self._hold_target[:2], self._alt_sp, self._hold_yaw)
         elif self.mode is FlightMode.RTL:
             home_xy = self.home_ned[:2]
@@ -578,8 +619,9 @@ class MavlinkVehicle:
             return self._position_action(self._hold_target[:2], alt, yaw)
         return self._position_action(self._hold_target[:2], self._alt_sp, self._hold_yaw)
 
-    def _position_action(self, xy: Sequence[float] | np.ndarray, alt: float, yaw: float,
-                         vel_ff: Sequence[float] | None = None) -> dict[str, Any]:
+    def _position_action(
+        self, xy: Sequence[float] | np.ndarray, alt: float, yaw: float, vel_ff: Sequence[float] | None = None
+    ) -> dict[str, Any]:
         p = self.plant
         kp = self._param("MPC_XY_P")
         vx = kp * (xy[0] - p.x) + (vel_ff[0] if vel_ff is not None else 0.0)
@@ -703,7 +745,8 @@ class MavlinkVehicle:
                 yaw_rate_max_rad_s=math.radians(float(pr["MC_YAWRATE_MAX"][0])),
                 hover_thrust=float(pr["MPC_THR_HOVER"][0]),
                 climb_rate_max_m_s=float(pr["MPC_Z_VEL_MAX_UP"][0]),
-                descent_rate_max_m_s=float(pr["MPC_Z_VEL_MAX_DN"][0]))
+                descent_rate_max_m_s=float(pr["MPC_Z_VEL_MAX_DN"][0]),
+            )
         except ConfigError as e:
             log.warning("parameter value rejected by the plant, keeping the old limits: %s", e)
             return
@@ -766,8 +809,7 @@ class MavlinkVehicle:
             result = self._set_mode(FlightMode.HOLD)
         elif cmd == M.MAV_CMD_DO_SET_MODE:
             result = M.MAV_RESULT_DENIED
-            if (math.isfinite(prm[0]) and math.isfinite(prm[1])
-                    and int(prm[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
+            if math.isfinite(prm[0]) and math.isfinite(prm[1]) and int(prm[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 mode = FlightMode.from_px4(int(prm[1]), int(prm[2]) if math.isfinite(prm[2]) else 0)
                 result = self._set_mode(mode) if mode is not None else M.MAV_RESULT_UNSUPPORTED
         elif cmd == M.MAV_CMD_DO_REPOSITION:
@@ -836,8 +878,11 @@ class MavlinkVehicle:
         sp: dict[str, Any] = {"kind": "attitude"}
         if mask & M.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
             sp["att"] = prev.get("att", tuple(self.plant.attitude))
-            sp["rates"] = (0.0 if mask & 1 else msg.body_roll_rate, 0.0 if mask & 2 else msg.body_pitch_rate,
-                           0.0 if mask & 4 else msg.body_yaw_rate)
+            sp["rates"] = (
+                0.0 if mask & 1 else msg.body_roll_rate,
+                0.0 if mask & 2 else msg.body_pitch_rate,
+                0.0 if mask & 4 else msg.body_yaw_rate,
+            )
         else:
             sp["att"] = _quat_to_euler(msg.q)
             sp["rates"] = None
@@ -920,19 +965,20 @@ class MavlinkVehicle:
     # stations (QGroundControl, MAVProxy) do not wait for a time-out
     def _on_MISSION_REQUEST_LIST(self, msg: Any, link: _Link) -> None:
         if self._for_me(msg):
-            link.mav.mission_count_send(msg.get_srcSystem(), msg.get_srcComponent(), 0,
-                                        getattr(msg, "mission_type", 0))
+            link.mav.mission_count_send(msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0))
 
     def _on_MISSION_CLEAR_ALL(self, msg: Any, link: _Link) -> None:
         if self._for_me(msg):
-            link.mav.mission_ack_send(msg.get_srcSystem(), msg.get_srcComponent(), M.MAV_MISSION_ACCEPTED,
-                                      getattr(msg, "mission_type", 0))
+            link.mav.mission_ack_send(
+                msg.get_srcSystem(), msg.get_srcComponent(), M.MAV_MISSION_ACCEPTED, getattr(msg, "mission_type", 0)
+            )
 
     def _on_MISSION_COUNT(self, msg: Any, link: _Link) -> None:
         if self._for_me(msg):
             result = M.MAV_MISSION_ACCEPTED if msg.count == 0 else M.MAV_MISSION_UNSUPPORTED
-            link.mav.mission_ack_send(msg.get_srcSystem(), msg.get_srcComponent(), result,
-                                      getattr(msg, "mission_type", 0))
+            link.mav.mission_ack_send(
+                msg.get_srcSystem(), msg.get_srcComponent(), result, getattr(msg, "mission_type", 0)
+            )
 
     def _on_TIMESYNC(self, msg: Any, link: _Link) -> None:
         if msg.tc1 == 0:
@@ -988,8 +1034,7 @@ class MavlinkVehicle:
         t_us = int(self._clock * 1e6)
         if mid == M.MAVLINK_MSG_ID_HEARTBEAT:
             base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
-            if self.mode in (FlightMode.HOLD, FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.RTL,
-                             FlightMode.OFFBOARD):
+            if self.mode in (FlightMode.HOLD, FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.RTL, FlightMode.OFFBOARD):
                 base |= M.MAV_MODE_FLAG_AUTO_ENABLED | M.MAV_MODE_FLAG_GUIDED_ENABLED
             else:
                 base |= M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
@@ -1001,19 +1046,40 @@ class MavlinkVehicle:
             # the geofence health bit is set (no fence = nothing breached) so ground stations that
             # watch it (MAVProxy) do not announce a breach
             health = _SENSORS | M.MAV_SYS_STATUS_GEOFENCE | (_PREARM if (p.on_ground or self.armed) else 0)
-            mav.sys_status_send(_SENSORS | _PREARM, _SENSORS | _PREARM, health, 150, 12150, -1, 100,
-                                0, 0, 0, 0, 0, 0)
+            mav.sys_status_send(_SENSORS | _PREARM, _SENSORS | _PREARM, health, 150, 12150, -1, 100, 0, 0, 0, 0, 0, 0)
         elif mid == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             mav.extended_sys_state_send(M.MAV_VTOL_STATE_MC, self._landed_state())
         elif mid == M.MAVLINK_MSG_ID_BATTERY_STATUS:
             cells = [4050] * 3 + [65535] * 7
-            mav.battery_status_send(0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 32767, cells,
-                                    -1, -1, -1, 100, 0, M.MAV_BATTERY_CHARGE_STATE_OK)
+            mav.battery_status_send(
+                0,
+                M.MAV_BATTERY_FUNCTION_ALL,
+                M.MAV_BATTERY_TYPE_LIPO,
+                32767,
+                cells,
+                -1,
+                -1,
+                -1,
+                100,
+                0,
+                M.MAV_BATTERY_CHARGE_STATE_OK,
+            )
         elif mid == M.MAVLINK_MSG_ID_HOME_POSITION:
             hx, hy, hz = self.home_ned
             lat, lon = self._ned_to_latlon(hx, hy)
-            mav.home_position_send(int(lat * 1e7), int(lon * 1e7), int((self.home_alt - hz) * 1000),
-                                   hx, hy, hz, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t_us)
+            mav.home_position_send(
+                int(lat * 1e7),
+                int(lon * 1e7),
+                int((self.home_alt - hz) * 1000),
+                hx,
+                hy,
+                hz,
+                [1.0, 0.0, 0.0, 0.0],
+                0.0,
+                0.0,
+                0.0,
+                t_us,
+            )
         elif mid == M.MAVLINK_MSG_ID_ATTITUDE:
             pr, qr, rr = (float(v) for v in p.body_rates)
             mav.attitude_send(t_ms, p.roll, p.pitch, p.yaw, pr, qr, rr)
@@ -1026,29 +1092,50 @@ class MavlinkVehicle:
         elif mid == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             lat, lon = self._ned_to_latlon(p.x, p.y)
             hdg = int(round(math.degrees(p.yaw) * 100)) % 36000
-            mav.global_position_int_send(t_ms, int(lat * 1e7), int(lon * 1e7),
-                                         int((self.home_alt - p.z) * 1000),
-                                         int((self.home_ned[2] - p.z) * 1000),
-                                         int(p.vx * 100), int(p.vy * 100), int(p.vz * 100), hdg)
+            mav.global_position_int_send(
+                t_ms,
+                int(lat * 1e7),
+                int(lon * 1e7),
+                int((self.home_alt - p.z) * 1000),
+                int((self.home_ned[2] - p.z) * 1000),
+                int(p.vx * 100),
+                int(p.vy * 100),
+                int(p.vz * 100),
+                hdg,
+            )
         elif mid == M.MAVLINK_MSG_ID_GPS_RAW_INT:
             lat, lon = self._ned_to_latlon(p.x, p.y)
             gs = math.hypot(p.vx, p.vy)
             cog = int(round(math.degrees(math.atan2(p.vy, p.vx)) * 100)) % 36000 if gs > 0.1 else 65535
-            mav.gps_raw_int_send(t_us, M.GPS_FIX_TYPE_3D_FIX, int(lat * 1e7), int(lon * 1e7),
-                                 int((self.home_alt - p.z) * 1000), 80, 120, int(gs * 100), cog, 12)
+            mav.gps_raw_int_send(
+                t_us,
+                M.GPS_FIX_TYPE_3D_FIX,
+                int(lat * 1e7),
+                int(lon * 1e7),
+                int((self.home_alt - p.z) * 1000),
+                80,
+                120,
+                int(gs * 100),
+                cog,
+                12,
+            )
         elif mid == M.MAVLINK_MSG_ID_VFR_HUD:
             gs = math.hypot(p.vx, p.vy)
             thr = int(round(100 * p.thrust_n / p.params.max_thrust_n))
             mav.vfr_hud_send(gs, gs, int(math.degrees(p.yaw)) % 360, thr, self.home_alt - p.z, -p.vz)
         elif mid == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            caps = (M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                    | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                    | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                    | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                    | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+            caps = (
+                M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            )
             version = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0 (release)
-            mav.autopilot_version_send(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
-                                       0x4D464C43_00000000 | self.system_id)
+            mav.autopilot_version_send(
+                caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x4D464C43_00000000 | self.system_id
+            )
 
 
 def _param_name(raw: Any) -> str:
@@ -1061,8 +1148,12 @@ def _euler_to_quat(roll: float, pitch: float, yaw: float) -> tuple[float, float,
     cr, sr = math.cos(roll / 2), math.sin(roll / 2)
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
     cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
 
 
 def _quat_to_euler(q: Sequence[float]) -> tuple[float, float, float]:
@@ -1081,21 +1172,35 @@ def _quat_to_euler(q: Sequence[float]) -> tuple[float, float, float]:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m hil_sim.mavlink_vehicle",
-        description="Run the built-in MAVLink 2 quadrotor (PX4-like SITL stand-in) in real time.")
-    ap.add_argument("--out", action="append", metavar="URL",
-                    help="pymavlink connection URL; repeat for several (default udpout:127.0.0.1:14540)")
+        description="Run the built-in MAVLink 2 quadrotor (PX4-like SITL stand-in) in real time.",
+    )
+    ap.add_argument(
+        "--out",
+        action="append",
+        metavar="URL",
+        help="pymavlink connection URL; repeat for several (default udpout:127.0.0.1:14540)",
+    )
     ap.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
     ap.add_argument("--compid", type=int, default=1, help="MAVLink component id (default 1)")
-    ap.add_argument("--home", default=",".join(str(v) for v in DEFAULT_HOME), metavar="LAT,LON,ALT",
-                    help="home position in degrees and metres AMSL (default %(default)s)")
+    ap.add_argument(
+        "--home",
+        default=",".join(str(v) for v in DEFAULT_HOME),
+        metavar="LAT,LON,ALT",
+        help="home position in degrees and metres AMSL (default %(default)s)",
+    )
     ap.add_argument("--seed", type=int, default=None, help="seed of the plant's random generator")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    ap.add_argument("--signing-key", default=None, metavar="HEX",
-                    help="MAVLink 2 signing key as 64 hex digits (signs output, rejects unsigned input)")
+    ap.add_argument(
+        "--signing-key",
+        default=None,
+        metavar="HEX",
+        help="MAVLink 2 signing key as 64 hex digits (signs output, rejects unsigned input)",
+    )
     ap.add_argument("-v", "--verbose", action="store_true", help="log commands and mode changes")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING, format="%(asctime)s %(name)s: %(message)s"
+    )
     try:
         home = tuple(float(v) for v in args.home.split(","))
         if len(home) != 3:

@@ -116,8 +116,9 @@ class DroneRigs:
         arena = dict(spec.get("arena", {}))
         _check_keys(arena, {"bounds_m", "obstacles"}, "rig.arena")
         obstacles = [(float(o[0]), float(o[1]), float(o[2]) / 2.0) for o in arena.get("obstacles", ())]
-        return Quadrotor(base.with_(**over), seed=seed, obstacles=obstacles,
-                         bounds_m=float(arena.get("bounds_m", 10.0)))
+        return Quadrotor(
+            base.with_(**over), seed=seed, obstacles=obstacles, bounds_m=float(arena.get("bounds_m", 10.0))
+        )
 
     def open(self, fw: FirmwareClient, spec: Mapping[str, Any], *, seed: int) -> DroneRig:
         from .mavlink_vehicle import MavlinkVehicle
@@ -142,11 +143,21 @@ class DroneRigs:
         bounds = plant.bounds_m
         plant.bounds_m = float("inf")
         vehicle = MavlinkVehicle(plant, links, streams=False)
-        return DroneRig(vehicle, fw, obstacles=obstacles, bounds_m=bounds, body_radius_m=plant.params.body_radius_m,
-                        transport=transport, udp_port=port, sensors=sensor_model(spec.get("sensors"), 9, seed))
+        return DroneRig(
+            vehicle,
+            fw,
+            obstacles=obstacles,
+            bounds_m=bounds,
+            body_radius_m=plant.params.body_radius_m,
+            transport=transport,
+            udp_port=port,
+            sensors=sensor_model(spec.get("sensors"), 9, seed),
+        )
 
 
 DRONE = DroneRigs()
+
+
 class RobotRigs:
     """Mobile robot rigs (HIL_ROBOT / ACT_ROBOT) for D3, with the external tracker and the host's filter."""
 
@@ -173,8 +184,15 @@ class RobotRigs:
         goal = plant.field.goals[0]
         sensing = dict(spec.get("sensing", {}))
         _check_keys(sensing, {"field_edges"}, "rig.sensing")
-        return RobotBridge(plant, fw, goal, sensor_model(spec.get("sensors"), 3, seed), tracker=tracker,
-                           pose_filter=pose_filter, field_edges=bool(sensing.get("field_edges", False)))
+        return RobotBridge(
+            plant,
+            fw,
+            goal,
+            sensor_model(spec.get("sensors"), 3, seed),
+            tracker=tracker,
+            pose_filter=pose_filter,
+            field_edges=bool(sensing.get("field_edges", False)),
+        )
 
 
 ROBOT = RobotRigs()

@@ -64,8 +64,10 @@ class TrackerParams:
     def check_against(self, control_rate_hz: float) -> None:
         """A tracker faster than the control loop cannot work here: each tick takes at most one frame."""
         if self.rate_hz > control_rate_hz + 1e-9:
-            raise PlantConfigError(f"tracker.rate_hz: {self.rate_hz:g} Hz is above the control rate "
-                                   f"{control_rate_hz:g} Hz (the rig reads one frame per control tick)")
+            raise PlantConfigError(
+                f"tracker.rate_hz: {self.rate_hz:g} Hz is above the control rate "
+                f"{control_rate_hz:g} Hz (the rig reads one frame per control tick)"
+            )
 
 
 class ExternalTracker:
@@ -97,8 +99,13 @@ class ExternalTracker:
         if drop < p.dropout_probability:
             self.dropped += 1
             return None
-        return np.array([pose[0] + p.position_std_m * nx, pose[1] + p.position_std_m * ny,
-                         wrap_angle(float(pose[2]) + p.heading_std_rad * nh)])
+        return np.array(
+            [
+                pose[0] + p.position_std_m * nx,
+                pose[1] + p.position_std_m * ny,
+                wrap_angle(float(pose[2]) + p.heading_std_rad * nh),
+            ]
+        )
 
     def poll(self, pose: Sequence[float] | np.ndarray) -> np.ndarray | None:
         """Called once per control tick with the true pose at the tick's start: takes a frame when one is due and

@@ -13,8 +13,9 @@ export MFLC_REQUIRE_BUILDS=1
 echo "== build"
 bash tools/build.sh
 
-echo "== lint (ruff check on host/ and hil_sim/)"
+echo "== lint and format (ruff check, ruff format --check on host/ and hil_sim/)"
 .venv/bin/ruff check
+.venv/bin/ruff format --check
 
 echo "== types (mypy on host/ and hil_sim/)"
 .venv/bin/mypy

@@ -267,7 +267,9 @@ class CartPendulum:
         x, xd, th, w = self.state
         return np.array([x, xd, wrap_angle(float(th)), w])
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start hanging at rest at x = 0 unless ``options["state"] = [x, xdot, theta, omega]``.
 
         ``options["random_state_std"] = [sx, sxd, sth, sw]`` adds seeded gaussian perturbations.
@@ -291,7 +293,9 @@ class CartPendulum:
 
     def step(self, action: float) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply ``action`` volts (clipped) for one control period; RK4 substeps (Gymnasium API)."""
-        v_cmd = float(action) if isinstance(action, (int, float)) else float(np.asarray(action, dtype=float).reshape(-1)[0])
+        v_cmd = (
+            float(action) if isinstance(action, (int, float)) else float(np.asarray(action, dtype=float).reshape(-1)[0])
+        )
         x, xd, th, w, constraint, terminated = self.step_fast(v_cmd)
         v = self._voltage_v
         info: dict[str, Any] = {

@@ -173,9 +173,21 @@ class QuadrotorParams:
 
     def validate(self) -> None:
         """Raise :class:`mflc.errors.ConfigError` on values that make no physical sense."""
-        positive = ("mass_kg", "gravity_m_s2", "dt_s", "att_natural_freq_rad_s", "att_damping",
-                    "att_rate_max_rad_s", "tilt_max_rad", "yaw_natural_freq_rad_s", "yaw_damping",
-                    "yaw_rate_max_rad_s", "motor_tau_s", "climb_rate_max_m_s", "descent_rate_max_m_s")
+        positive = (
+            "mass_kg",
+            "gravity_m_s2",
+            "dt_s",
+            "att_natural_freq_rad_s",
+            "att_damping",
+            "att_rate_max_rad_s",
+            "tilt_max_rad",
+            "yaw_natural_freq_rad_s",
+            "yaw_damping",
+            "yaw_rate_max_rad_s",
+            "motor_tau_s",
+            "climb_rate_max_m_s",
+            "descent_rate_max_m_s",
+        )
         for name in positive:
             if not getattr(self, name) > 0.0:
                 raise ConfigError(f"QuadrotorParams.{name} must be > 0, got {getattr(self, name)!r}")
@@ -185,9 +197,16 @@ class QuadrotorParams:
             raise ConfigError("QuadrotorParams.tilt_max_rad must be < 1.2 rad")
         if int(self.substeps) < 1:
             raise ConfigError("QuadrotorParams.substeps must be >= 1")
-        for name in ("drag_linear_xy_per_s", "drag_linear_z_per_s", "drag_quadratic_xy_per_m",
-                     "drag_quadratic_z_per_m", "body_radius_m", "disturbance_accel_std_m_s2",
-                     "init_position_std_m", "init_attitude_std_rad"):
+        for name in (
+            "drag_linear_xy_per_s",
+            "drag_linear_z_per_s",
+            "drag_quadratic_xy_per_m",
+            "drag_quadratic_z_per_m",
+            "body_radius_m",
+            "disturbance_accel_std_m_s2",
+            "init_position_std_m",
+            "init_attitude_std_rad",
+        ):
             if getattr(self, name) < 0.0:
                 raise ConfigError(f"QuadrotorParams.{name} must be >= 0")
 
@@ -236,9 +255,15 @@ class Quadrotor:
     max_episode_steps: ``truncated`` becomes true after this many steps (seed: 30 s = 3000); None = never.
     """
 
-    def __init__(self, params: QuadrotorParams | None = None, *, seed: int | None = None,
-                 obstacles: Sequence[Sequence[float]] = (), bounds_m: float = 10.0,
-                 max_episode_steps: int | None = None) -> None:
+    def __init__(
+        self,
+        params: QuadrotorParams | None = None,
+        *,
+        seed: int | None = None,
+        obstacles: Sequence[Sequence[float]] = (),
+        bounds_m: float = 10.0,
+        max_episode_steps: int | None = None,
+    ) -> None:
         self.params = params if params is not None else QuadrotorParams()
         self.params.validate()
         self.obstacles = _as_obstacles(obstacles)
@@ -253,8 +278,7 @@ class Quadrotor:
         self.action_high = np.array([tmax, tmax, math.pi])
         inf = math.inf
         b = self.bounds_m
-        self.observation_low = np.array([-b, -b, -inf, -inf, -inf, -inf, -tmax, -tmax, -math.pi,
-                                         -inf, -inf, -inf])
+        self.observation_low = np.array([-b, -b, -inf, -inf, -inf, -inf, -tmax, -tmax, -math.pi, -inf, -inf, -inf])
         self.observation_high = np.array([b, b, 0.0, inf, inf, inf, tmax, tmax, math.pi, inf, inf, inf])
         self._set_state_defaults()
 
@@ -313,8 +337,9 @@ class Quadrotor:
         return np.concatenate((self.position, self.velocity, self.attitude, self.body_rates))
 
     # ------------------------------------------------------------------ API
-    def reset(self, seed: int | None = None, options: Mapping[str, Any] | None = None
-              ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, seed: int | None = None, options: Mapping[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode.
 
         options: ``position`` (x, y) or (x, y, z) NED [m] (default (0, 0) at the hold altitude),
@@ -371,8 +396,9 @@ class Quadrotor:
         wn, zeta = p.att_natural_freq_rad_s, p.att_damping
         wny, zy = p.yaw_natural_freq_rad_s, p.yaw_damping
         g, m = p.gravity_m_s2, p.mass_kg
-        dist = (self.np_random.normal(0.0, p.disturbance_accel_std_m_s2, 3)
-                if p.disturbance_accel_std_m_s2 > 0.0 else None)
+        dist = (
+            self.np_random.normal(0.0, p.disturbance_accel_std_m_s2, 3) if p.disturbance_accel_std_m_s2 > 0.0 else None
+        )
         self._hard_landing = False
         for _ in range(p.substeps):
             # attitude loops (semi-implicit Euler: rate first)
@@ -429,8 +455,13 @@ class Quadrotor:
         out = abs(self.x) > self.bounds_m or abs(self.y) > self.bounds_m
         terminated = collision or out
         truncated = self.max_episode_steps is not None and self.steps >= self.max_episode_steps
-        return (self.observation(), 0.0, bool(terminated), bool(truncated),
-                self._info(collision=collision, obstacle=obstacle, out_of_range=out))
+        return (
+            self.observation(),
+            0.0,
+            bool(terminated),
+            bool(truncated),
+            self._info(collision=collision, obstacle=obstacle, out_of_range=out),
+        )
 
     # ------------------------------------------------------------------ internals
     def _apply_action(self, action: Any) -> None:
@@ -479,8 +510,9 @@ class Quadrotor:
         if self._targets.thrust is not None:
             return self._targets.thrust * tmax
         h, hdot = self.altitude_m, -self.vz
-        v_sp = min(max(p.alt_pos_gain_per_s * (self.altitude_setpoint_m - h), -p.descent_rate_max_m_s),
-                   p.climb_rate_max_m_s)
+        v_sp = min(
+            max(p.alt_pos_gain_per_s * (self.altitude_setpoint_m - h), -p.descent_rate_max_m_s), p.climb_rate_max_m_s
+        )
         e = v_sp - hdot
         if not (self.on_ground and e <= 0.0):
             self._alt_int = min(max(self._alt_int + p.alt_vel_int_gain_per_s2 * e * p.dt_s, -3.0), 3.0)

@@ -192,7 +192,9 @@ def bearing_to(pose: Sequence[float] | np.ndarray, point: Sequence[float]) -> fl
     return wrap_angle(math.atan2(point[1] - pose[1], point[0] - pose[0]) - pose[2])
 
 
-def goal_offset(pose: Sequence[float] | np.ndarray, goal: Sequence[float], *, frame: str = "world") -> tuple[float, float]:
+def goal_offset(
+    pose: Sequence[float] | np.ndarray, goal: Sequence[float], *, frame: str = "world"
+) -> tuple[float, float]:
     """Goal minus position, m: ``(dX, dY)`` in the world frame, or ``(forward, left)`` with ``frame="robot"``."""
     dx, dy = goal[0] - pose[0], goal[1] - pose[1]
     if frame == "world":
@@ -213,7 +215,9 @@ class ObstacleInfo(NamedTuple):
     index: int | None  # type: ignore[assignment]  # shadows tuple.index (public name); in field.obstacles, None if none
 
 
-def nearest_obstacle(pose: Sequence[float] | np.ndarray, field_map: FieldMap, body_radius_m: float = 0.19) -> ObstacleInfo:
+def nearest_obstacle(
+    pose: Sequence[float] | np.ndarray, field_map: FieldMap, body_radius_m: float = 0.19
+) -> ObstacleInfo:
     """The obstacle with the smallest clearance from the robot body; ``inf`` clearance if none."""
     best = ObstacleInfo(math.inf, 0.0, math.inf, math.inf, None)
     for i, o in enumerate(field_map.obstacles):
@@ -224,16 +228,23 @@ def nearest_obstacle(pose: Sequence[float] | np.ndarray, field_map: FieldMap, bo
     return best
 
 
-def nearest_obstacle_or_edge(pose: Sequence[float] | np.ndarray, field_map: FieldMap,
-                             body_radius_m: float = 0.19) -> ObstacleInfo:
+def nearest_obstacle_or_edge(
+    pose: Sequence[float] | np.ndarray, field_map: FieldMap, body_radius_m: float = 0.19
+) -> ObstacleInfo:
     """As :func:`nearest_obstacle`, the field's edge counting as an obstacle too: the nearest of the obstacles
     and the four edges (an edge's clearance is the distance to it minus the body radius, its bearing the
     direction of the edge's nearest point, i.e. perpendicular to it; ``index`` -1 to -4)."""
     best = nearest_obstacle(pose, field_map, body_radius_m)
     x0, x1, y0, y1 = field_map.bounds_m
     px, py = float(pose[0]), float(pose[1])
-    for i, (d, ang, dx, dy) in enumerate(((px - x0, math.pi, x0 - px, 0.0), (x1 - px, 0.0, x1 - px, 0.0),
-                                          (py - y0, -math.pi / 2, 0.0, y0 - py), (y1 - py, math.pi / 2, 0.0, y1 - py))):
+    for i, (d, ang, dx, dy) in enumerate(
+        (
+            (px - x0, math.pi, x0 - px, 0.0),
+            (x1 - px, 0.0, x1 - px, 0.0),
+            (py - y0, -math.pi / 2, 0.0, y0 - py),
+            (y1 - py, math.pi / 2, 0.0, y1 - py),
+        )
+    ):
         c = d - body_radius_m
         if c < best.clearance_m:
             best = ObstacleInfo(c, wrap_angle(ang - float(pose[2])), dx, dy, -1 - i)
@@ -287,7 +298,9 @@ class KinectTrackerParams:
 class KinectTracker:
     """Seeded noisy pose measurements: gaussian on x, y and heading, optional dropouts (``None``)."""
 
-    def __init__(self, params: KinectTrackerParams | None = None, *, seed: int | np.random.SeedSequence | None = None) -> None:
+    def __init__(
+        self, params: KinectTrackerParams | None = None, *, seed: int | np.random.SeedSequence | None = None
+    ) -> None:
         self.params: KinectTrackerParams = params if params is not None else KinectTrackerParams()
         self.np_random: np.random.Generator = np.random.default_rng(seed)
 
@@ -304,7 +317,11 @@ class KinectTracker:
         if drop < p.dropout_probability:
             return None
         return np.array(
-            [pose[0] + p.position_std_m * nx, pose[1] + p.position_std_m * ny, wrap_angle(pose[2] + p.heading_std_rad * nh)]
+            [
+                pose[0] + p.position_std_m * nx,
+                pose[1] + p.position_std_m * ny,
+                wrap_angle(pose[2] + p.heading_std_rad * nh),
+            ]
         )
 
 
@@ -345,7 +362,9 @@ class MobileRobot:
         """True pose ``[x, y, heading wrapped]``."""
         return np.array([self.pose[0], self.pose[1], wrap_angle(float(self.pose[2]))])
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start at ``options["pose"]``, or a seeded random free pose with ``options["random_start"]``,
         else at ``field.start_pose``; at rest."""
         if seed is not None:
@@ -454,7 +473,9 @@ class MobileRobot:
         ticks = 0
         rotated = 0.0
         collision, hit, out = False, None, False
-        budget = 10 + int(4 * (target_rot / p.max_turn_rate_radps + p.max_turn_rate_radps / p.max_angular_accel_radps2) / p.dt_s)
+        budget = 10 + int(
+            4 * (target_rot / p.max_turn_rate_radps + p.max_turn_rate_radps / p.max_angular_accel_radps2) / p.dt_s
+        )
         while target_rot - rotated > p.angle_tolerance_rad and ticks < budget:
             w = sign * self._profile(target_rot - rotated, p.max_turn_rate_radps, p.max_angular_accel_radps2)
             h0 = float(self.pose[2])

@@ -24,10 +24,18 @@ class BaselineResult:
     max_abs_x_m: float
 
 
-def energy_swing_up(cfg: D1Config, plant: Any, *, k_energy: float = 20.0, k_centre: float = 3.0,
-                    e_margin_j: float = 0.02,
-                    k_vel_v_per_mps: float = 30.0, a_max: float = 6.0, time_limit_s: float = 20.0,
-                    hold_s: float = 3.0) -> BaselineResult:
+def energy_swing_up(
+    cfg: D1Config,
+    plant: Any,
+    *,
+    k_energy: float = 20.0,
+    k_centre: float = 3.0,
+    e_margin_j: float = 0.02,
+    k_vel_v_per_mps: float = 30.0,
+    a_max: float = 6.0,
+    time_limit_s: float = 20.0,
+    hold_s: float = 3.0,
+) -> BaselineResult:
     """One swing-up from hanging at rest; success when captured and held for hold_s. ``plant``: the exact
     cart-pendulum of the experiment (a Gymnasium-style env with ``params``; ``mflc.rig`` factories give it)."""
     p = plant.params

@@ -56,8 +56,10 @@ def cmd_list(_: argparse.Namespace) -> int:
 
     files = sorted(EXPERIMENTS.glob("*.toml"))
     if not files:
-        raise MflcError(f"no experiment files in {EXPERIMENTS}: the installation is incomplete; reinstall the package "
-                        "(pip install mflc, or pip install -e . in a checkout)")
+        raise MflcError(
+            f"no experiment files in {EXPERIMENTS}: the installation is incomplete; reinstall the package "
+            "(pip install mflc, or pip install -e . in a checkout)"
+        )
     for p in files:
         try:
             print(f"{p.stem:28s} {designs.load(p).describe()}")
@@ -92,6 +94,7 @@ def pin_cpu(spec: str | None) -> int | None:
 def _idlest_cpu(cpus: list[int], window_s: float = 0.05) -> int:
     """The allowed CPU that was idle the longest over a short window (/proc/stat), so that runs started side by side
     do not share a core; the process id decides where /proc/stat cannot be read."""
+
     def idle() -> dict[int, int]:
         out = {}
         with open("/proc/stat") as f:
@@ -152,8 +155,18 @@ def _open_link(firmware: str, pin: str | None):  # noqa: ANN202
     from mflc.link.client import open_firmware
 
     conn = connection(firmware)
-    local = conn.startswith(("native", "inproc", "qemu", "faults:native", "faults:inproc", "faults:qemu",
-                             "can:slcan:native", "can:slcan:qemu"))
+    local = conn.startswith(
+        (
+            "native",
+            "inproc",
+            "qemu",
+            "faults:native",
+            "faults:inproc",
+            "faults:qemu",
+            "can:slcan:native",
+            "can:slcan:qemu",
+        )
+    )
     old_affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     if local:
         pin_cpu(pin)  # the firmware process started next inherits the CPU
@@ -195,11 +208,22 @@ def write_run(design: Any, fw: Any, prog: Any, summary: dict[str, Any], run_dir:
         design.figures(prog, summary, run_dir)
 
 
-def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: int | None = None,
-                 out: Path | None = None, resume: bool = False, checkpoint_every: int = 100,
-                 progress: bool = True, quiet: bool = False, pin: str | None = None,
-                 overrides: Sequence[str] = (), callbacks: Sequence[Any] = (),
-                 figures: bool = True) -> tuple[dict[str, Any], Path]:
+def run_training(
+    exp: str,
+    firmware: str,
+    *,
+    trials: int | None = None,
+    seed: int | None = None,
+    out: Path | None = None,
+    resume: bool = False,
+    checkpoint_every: int = 100,
+    progress: bool = True,
+    quiet: bool = False,
+    pin: str | None = None,
+    overrides: Sequence[str] = (),
+    callbacks: Sequence[Any] = (),
+    figures: bool = True,
+) -> tuple[dict[str, Any], Path]:
     """Trains one experiment end to end; returns its summary and the run directory. ``callbacks`` are added to
     the loop's (a MAVLink monitor, mflc.gcs; a sweep's progress reporter, mflc.sweep); ``figures``: write the
     run's PNG figures."""
@@ -215,8 +239,9 @@ def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: in
         if trials is not None:
             total = trials if total is None else min(total, trials)
         bar = ProgressBar(total, design.name, enabled=progress)
-        tr = Trainer(design, fw, callbacks=[bar, CheckpointCallback(ckpt, checkpoint_every), *callbacks],
-                     max_trials=trials)
+        tr = Trainer(
+            design, fw, callbacks=[bar, CheckpointCallback(ckpt, checkpoint_every), *callbacks], max_trials=trials
+        )
         if resume and ckpt.exists():
             tr.load(ckpt)
             bar.bar.update(tr.prog.trial)
@@ -243,10 +268,12 @@ def run_training(exp: str, firmware: str, *, trials: int | None = None, seed: in
 
 def _headline(design: Any, summary: dict[str, Any], wall: float) -> str:
     g = summary.get("success_rate_greedy")
-    return (f"{design.name}: {summary['trials']} trials, greedy success {'n/a' if g is None else f'{100 * g:.1f}%'}, "
-            f"greedy constraint violations {summary.get('constraint_violations_greedy')}, "
-            f"{summary['sim_time_s']:.0f} s simulated in {wall:.1f} s wall "
-            f"({summary['sim_seconds_per_wall_second']:.0f}x real time)")
+    return (
+        f"{design.name}: {summary['trials']} trials, greedy success {'n/a' if g is None else f'{100 * g:.1f}%'}, "
+        f"greedy constraint violations {summary.get('constraint_violations_greedy')}, "
+        f"{summary['sim_time_s']:.0f} s simulated in {wall:.1f} s wall "
+        f"({summary['sim_seconds_per_wall_second']:.0f}x real time)"
+    )
 
 
 def mavlink_monitor(a: argparse.Namespace) -> Any:
@@ -260,19 +287,34 @@ def mavlink_monitor(a: argparse.Namespace) -> Any:
     from mflc.gcs import MavlinkMonitor, signing_key
 
     key = signing_key(a.mavlink_key) if a.mavlink_key is not None else None
-    return MavlinkMonitor(a.mavlink, sysid=a.mavlink_sysid, compid=a.mavlink_compid, key=key,
-                          tlog=Path(a.mavlink_tlog) if a.mavlink_tlog else None)
+    return MavlinkMonitor(
+        a.mavlink,
+        sysid=a.mavlink_sysid,
+        compid=a.mavlink_compid,
+        key=key,
+        tlog=Path(a.mavlink_tlog) if a.mavlink_tlog else None,
+    )
 
 
 def cmd_train(a: argparse.Namespace) -> int:
     monitor = mavlink_monitor(a)
     if monitor is not None:
-        print(f"MAVLink: system {monitor.sysid} component {monitor.compid} on {', '.join(a.mavlink)}",
-              file=sys.stderr)
+        print(f"MAVLink: system {monitor.sysid} component {monitor.compid} on {', '.join(a.mavlink)}", file=sys.stderr)
     try:
-        run_training(a.experiment, a.firmware, trials=a.trials, seed=a.seed, out=Path(a.out) if a.out else None,
-                     resume=a.resume, checkpoint_every=a.checkpoint_every, progress=not a.no_progress, pin=a.pin,
-                     overrides=a.set, callbacks=[monitor] if monitor is not None else [], figures=not a.no_figures)
+        run_training(
+            a.experiment,
+            a.firmware,
+            trials=a.trials,
+            seed=a.seed,
+            out=Path(a.out) if a.out else None,
+            resume=a.resume,
+            checkpoint_every=a.checkpoint_every,
+            progress=not a.no_progress,
+            pin=a.pin,
+            overrides=a.set,
+            callbacks=[monitor] if monitor is not None else [],
+            figures=not a.no_figures,
+        )
     finally:
         if monitor is not None:
             monitor.close()
@@ -292,14 +334,30 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     def show(s: dict[str, Any]) -> None:
         if not a.no_progress:
             return
-        print(f"{s['experiment']} seed {s['seed']}: table CRC-32 0x{s.get('firmware_table_crc32', 0):08X}, "
-              f"{s['wall_time_s']:.1f} s", flush=True)
+        print(
+            f"{s['experiment']} seed {s['seed']}: table CRC-32 0x{s.get('firmware_table_crc32', 0):08X}, "
+            f"{s['wall_time_s']:.1f} s",
+            flush=True,
+        )
 
-    res = run_sweep(a.experiments, seeds, runner=run_training, open_design=_open_design, slug=run_slug(a.firmware),
-                    firmware=a.firmware,
-                    trials=a.trials, overrides=a.set, out=out, address=a.address, workers=a.workers,
-                    max_retries=a.retries, progress=not a.no_progress, on_result=show, figures=a.figures,
-                    command=_sweep_command(a))
+    res = run_sweep(
+        a.experiments,
+        seeds,
+        runner=run_training,
+        open_design=_open_design,
+        slug=run_slug(a.firmware),
+        firmware=a.firmware,
+        trials=a.trials,
+        overrides=a.set,
+        out=out,
+        address=a.address,
+        workers=a.workers,
+        max_retries=a.retries,
+        progress=not a.no_progress,
+        on_result=show,
+        figures=a.figures,
+        command=_sweep_command(a),
+    )
     print("\n".join(robustness_markdown(json.loads(Path(res.paths["json"]).read_text()))))
     print(f"sweep: {res.paths['json']}, {res.paths['markdown']}")
     return 0
@@ -357,8 +415,10 @@ def cmd_info(a: argparse.Namespace) -> int:
         info = fw.info
         assert info is not None
         print(f"protocol v{info.protocol_version}, schema 0x{info.schema_hash:08X}, build {info.build_id:08x}")
-        print(f"board {info.board}, design {info.design}, {info.max_tables} tables of {info.table_capacity} B, "
-              f"max payload {info.max_payload} B")
+        print(
+            f"board {info.board}, design {info.design}, {info.max_tables} tables of {info.table_capacity} B, "
+            f"max payload {info.max_payload} B"
+        )
         for t in range(info.max_tables):
             try:
                 st = fw.table_status(t)
@@ -403,8 +463,9 @@ def cmd_table(a: argparse.Namespace) -> int:
             fw.set_params(params)
             t = _load_table(a.file, a.table)
             if t.shape != (spec.n_states, spec.n_actions):
-                raise MflcError(f"{a.file}: shape {t.shape}, table {a.table} of {design.name} is "
-                                f"{spec.n_states} x {spec.n_actions}")
+                raise MflcError(
+                    f"{a.file}: shape {t.shape}, table {a.table} of {design.name} is {spec.n_states} x {spec.n_actions}"
+                )
             st = fw.push_table(a.table, t, version=a.version, disc_hash=spec.disc_hash, frac_bits=spec.frac_bits)
             print(f"pushed {t.shape} to table {a.table}: state {M_state(st.state)}")
         else:
@@ -434,36 +495,59 @@ def cmd_report(a: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="mflc", description="multi-function learning control: host CLI")
-    ap.add_argument("-v", "--verbose", action="count", default=0,
-                    help="log what the library does (-v: connections and configuration, -vv: retries, trials)")
+    ap.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=0,
+        help="log what the library does (-v: connections and configuration, -vv: retries, trials)",
+    )
     sub = ap.add_subparsers(dest="cmd", required=True)
     sub.add_parser("list", help="list the experiments").set_defaults(func=cmd_list)
 
     t = sub.add_parser("train", help="train an experiment through the firmware")
     t.add_argument("experiment")
-    t.add_argument("--firmware", default="native", help="native (default, simulated rig) | inproc | qemu | connection string")
+    t.add_argument(
+        "--firmware", default="native", help="native (default, simulated rig) | inproc | qemu | connection string"
+    )
     t.add_argument("--trials", type=int, help="stop after this many trials (default: the seed's schedule)")
     t.add_argument("--seed", type=int)
     t.add_argument("--out", help="run directory (default runs/<experiment>/<firmware>)")
     t.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
     t.add_argument("--checkpoint-every", type=int, default=100, help="trials between checkpoints")
     t.add_argument("--no-progress", action="store_true")
-    t.add_argument("--no-figures", action="store_true",
-                   help="write no PNG figures (results, trials and tables only; sweeps over seeds)")
+    t.add_argument(
+        "--no-figures",
+        action="store_true",
+        help="write no PNG figures (results, trials and tables only; sweeps over seeds)",
+    )
     t.add_argument("--report", help="also write the Markdown report to this path")
     t.add_argument("--pin", default="auto", help="CPU for the trainer and a local firmware: auto | none | N")
-    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a key of the experiment file (TOML value), e.g. schedule.trials_per_target=20")
+    t.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a key of the experiment file (TOML value), e.g. schedule.trials_per_target=20",
+    )
     g = t.add_argument_group("MAVLink ground-station monitoring (docs/GCS.md)")
-    g.add_argument("--mavlink", action="append", default=[], metavar="URL",
-                   help="publish the run as a MAVLink 2 system on this pymavlink connection (repeatable): "
-                        "udpout:127.0.0.1:14550 (QGroundControl), udpin:0.0.0.0:14551, tcpin:0.0.0.0:5760, "
-                        "/dev/ttyUSB0")
+    g.add_argument(
+        "--mavlink",
+        action="append",
+        default=[],
+        metavar="URL",
+        help="publish the run as a MAVLink 2 system on this pymavlink connection (repeatable): "
+        "udpout:127.0.0.1:14550 (QGroundControl), udpin:0.0.0.0:14551, tcpin:0.0.0.0:5760, "
+        "/dev/ttyUSB0",
+    )
     g.add_argument("--mavlink-sysid", type=int, help="MAVLink system id (default: the lowest one free on this machine)")
     g.add_argument("--mavlink-compid", type=int, help="MAVLink component id (default 1; 191 beside a MAVLink vehicle)")
-    g.add_argument("--mavlink-key", metavar="KEY",
-                   help="MAVLink 2 signing: 64 hex digits, a passphrase (SHA-256, as MAVProxy's 'signing key'), or "
-                        "@FILE; unsigned parameter writes and commands are then refused")
+    g.add_argument(
+        "--mavlink-key",
+        metavar="KEY",
+        help="MAVLink 2 signing: 64 hex digits, a passphrase (SHA-256, as MAVProxy's 'signing key'), or "
+        "@FILE; unsigned parameter writes and commands are then refused",
+    )
     g.add_argument("--mavlink-tlog", metavar="PATH", help="write a telemetry log (.tlog) of the MAVLink traffic")
     t.set_defaults(func=cmd_train)
 
@@ -471,11 +555,16 @@ def main(argv: list[str] | None = None) -> int:
     sw.add_argument("experiments", nargs="+", metavar="EXP")
     sw.add_argument("--seeds", required=True, help="seeds: A-B (inclusive), A,B,C or a mix (1-4,9)")
     sw.add_argument("--firmware", default="native", help="native (default) | qemu: each task starts its own")
-    sw.add_argument("--address", help="a running Ray cluster: auto (started with 'ray start' here) | HOST:PORT "
-                                      "(default: a local Ray started for this sweep)")
+    sw.add_argument(
+        "--address",
+        help="a running Ray cluster: auto (started with 'ray start' here) | HOST:PORT "
+        "(default: a local Ray started for this sweep)",
+    )
     sw.add_argument("--workers", type=int, help="local Ray: parallel tasks (default: the number of CPUs)")
     sw.add_argument("--trials", type=int, help="stop each run after this many trials (default: the schedule)")
-    sw.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key of every experiment")
+    sw.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a key of every experiment"
+    )
     sw.add_argument("--retries", type=int, default=3, help="attempts after a failed or killed task (default 3)")
     sw.add_argument("--out", help="sweep directory (default runs/sweep): run directories, sweep.json, sweep.md")
     sw.add_argument("--no-progress", action="store_true", help="no progress bar; a line per finished run instead")
@@ -485,14 +574,27 @@ def main(argv: list[str] | None = None) -> int:
     e = sub.add_parser("eval", help="evaluate a saved knowledge greedily")
     e.add_argument("experiment")
     e.add_argument("--knowledge", required=True)
-    e.add_argument("--trials", type=int, default=100, help="greedy trials (per target where the design has targets; D3: tours of the goals, the last without learning)")
-    e.add_argument("--realtime", type=float, metavar="SECONDS",
-                   help="run each trial in real time for SECONDS: the firmware free-runs at 100 Hz on its own clock")
+    e.add_argument(
+        "--trials",
+        type=int,
+        default=100,
+        help="greedy trials (per target where the design has targets; D3: tours of the goals, the last without learning)",
+    )
+    e.add_argument(
+        "--realtime",
+        type=float,
+        metavar="SECONDS",
+        help="run each trial in real time for SECONDS: the firmware free-runs at 100 Hz on its own clock",
+    )
     e.add_argument("--out", help="also write results.json and trials.json into this directory")
     e.add_argument("--firmware", default="native")
     e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key of the experiment")
-    e.add_argument("--map-seed", type=int, metavar="N",
-                   help="D3: evaluate on the map generated from seed N (hil_sim.maps) instead of the file's map")
+    e.add_argument(
+        "--map-seed",
+        type=int,
+        metavar="N",
+        help="D3: evaluate on the map generated from seed N (hil_sim.maps) instead of the file's map",
+    )
     e.set_defaults(func=cmd_eval)
 
     i = sub.add_parser("info", help="handshake with a firmware and print what it is")
@@ -515,15 +617,20 @@ def main(argv: list[str] | None = None) -> int:
     r.set_defaults(func=cmd_report)
 
     for p in (t, e, i, tb):
-        p.add_argument("--can-log", metavar="FILE", help="a CAN firmware (--firmware can:...): capture every frame "
-                       "with python-can's logger (.asc, .blf, .log, .csv, .trc); cantools reads it with protocol/mflc.dbc")
+        p.add_argument(
+            "--can-log",
+            metavar="FILE",
+            help="a CAN firmware (--firmware can:...): capture every frame "
+            "with python-can's logger (.asc, .blf, .log, .csv, .trc); cantools reads it with protocol/mflc.dbc",
+        )
 
     a = ap.parse_args(argv)
     if a.verbose:
         import logging
 
-        logging.basicConfig(level=logging.INFO if a.verbose == 1 else logging.DEBUG,
-                            format="%(asctime)s %(name)s: %(message)s")
+        logging.basicConfig(
+            level=logging.INFO if a.verbose == 1 else logging.DEBUG, format="%(asctime)s %(name)s: %(message)s"
+        )
     try:
         if getattr(a, "can_log", None):
             a.firmware = with_can_log(a.firmware, a.can_log)

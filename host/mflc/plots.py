@@ -40,14 +40,20 @@ def success_curve(summaries: Sequence[dict[str, Any]], path: Path, title: str) -
     return path
 
 
-def knowledge_maps(q0: np.ndarray, q1: np.ndarray, n_x: int, n_w: int, dx: np.ndarray, path: Path,
-                   title: str) -> Path:
+def knowledge_maps(q0: np.ndarray, q1: np.ndarray, n_x: int, n_w: int, dx: np.ndarray, path: Path, title: str) -> Path:
     """Knowledge before/after: for each (x, omega) cluster the greedy dx (colour) and its value (fig. 2.17)."""
     fig, axes = _subplots(1, 2, figsize=(8.4, 3.6), dpi=110, sharey=True)
     for ax, q, name in ((axes[0], q0, "initial"), (axes[1], q1, "final")):
         best = dx[np.argmax(q, axis=1)].reshape(n_x, n_w)
-        im = ax.imshow(best.T, origin="lower", aspect="auto", cmap="coolwarm", vmin=dx.min(), vmax=dx.max(),
-                       extent=(-0.5, n_x - 0.5, -0.5, n_w - 0.5))
+        im = ax.imshow(
+            best.T,
+            origin="lower",
+            aspect="auto",
+            cmap="coolwarm",
+            vmin=dx.min(),
+            vmax=dx.max(),
+            extent=(-0.5, n_x - 0.5, -0.5, n_w - 0.5),
+        )
         ax.set_title(f"{name} knowledge: greedy dx")
         ax.set_xlabel("x cluster (-1 .. 1 m)")
     axes[0].set_ylabel("omega cluster (-14 .. 14 rad/s)")
@@ -57,8 +63,9 @@ def knowledge_maps(q0: np.ndarray, q1: np.ndarray, n_x: int, n_w: int, dx: np.nd
     return path
 
 
-def cart_movement(trace: Sequence[tuple[float, float, float]], path: Path, title: str,
-                  interval: tuple[float, float] | None = None) -> Path:
+def cart_movement(
+    trace: Sequence[tuple[float, float, float]], path: Path, title: str, interval: tuple[float, float] | None = None
+) -> Path:
     """Cart position and pendulum angle during a successful greedy swing-up (fig. 2.19 / 2.24)."""
     fig, ax = _subplots(figsize=(6.4, 3.6), dpi=110)
     if trace:
@@ -78,9 +85,16 @@ def cart_movement(trace: Sequence[tuple[float, float, float]], path: Path, title
     return path
 
 
-def areas(constraint_points: Sequence[Sequence[float]], capture_points: Sequence[Sequence[float]], path: Path,
-          title: str, pole_length_m: float, cart_interval_m: tuple[float, float] | None = None,
-          tip_boxes: Sequence[Sequence[float]] = (), learning_trials: int | None = None) -> Path:
+def areas(
+    constraint_points: Sequence[Sequence[float]],
+    capture_points: Sequence[Sequence[float]],
+    path: Path,
+    title: str,
+    pole_length_m: float,
+    cart_interval_m: tuple[float, float] | None = None,
+    tip_boxes: Sequence[Sequence[float]] = (),
+    learning_trials: int | None = None,
+) -> Path:
     """Success area and constraint area (fig. 2.23), in the vertical plane of the rig: the pole tip where the
     swing section handed over to the inverted section (captures) and where the learned control met a constraint
     (tip areas: the tip; cart limits: the cart, on the rail line); the constraint areas drawn as given.
@@ -102,19 +116,36 @@ def areas(constraint_points: Sequence[Sequence[float]], capture_points: Sequence
         pts = [tip(p[0], p[1]) for p in capture_points if (p[2] >= split) == filled]
         if pts:
             a = np.array(pts)
-            ax.scatter(a[:, 0], a[:, 1], s=10, marker="o", label=f"capture ({phase})",
-                       facecolors="tab:green" if filled else "none", edgecolors="tab:green", lw=0.6)
+            ax.scatter(
+                a[:, 0],
+                a[:, 1],
+                s=10,
+                marker="o",
+                label=f"capture ({phase})",
+                facecolors="tab:green" if filled else "none",
+                edgecolors="tab:green",
+                lw=0.6,
+            )
         for kind, label in ((1, "tip in a constraint area"), (0, "cart at a limit")):
             sel = [p for p in constraint_points if int(p[0]) == kind and (p[3] >= split) == filled]
             if not sel:
                 continue
             a = np.array([tip(p[1], p[2]) if kind == 1 else (p[1], 0.0) for p in sel])
-            ax.scatter(a[:, 0], a[:, 1], s=14, marker="x" if kind == 1 else "|", color="tab:red" if filled else "tab:orange",
-                       lw=0.8, label=f"{label} ({phase})")
+            ax.scatter(
+                a[:, 0],
+                a[:, 1],
+                s=14,
+                marker="x" if kind == 1 else "|",
+                color="tab:red" if filled else "tab:orange",
+                lw=0.8,
+                label=f"{label} ({phase})",
+            )
     ax.axhline(0.0, color="k", lw=0.5)
     ax.set_xlabel("horizontal position [m]")
     ax.set_ylabel("tip height above the pivot [m]")
-    ax.set_ylim(-1.1 * pole_length_m, max(1.5 * pole_length_m, *(b[3] for b in tip_boxes)) if tip_boxes else 1.5 * pole_length_m)
+    ax.set_ylim(
+        -1.1 * pole_length_m, max(1.5 * pole_length_m, *(b[3] for b in tip_boxes)) if tip_boxes else 1.5 * pole_length_m
+    )
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=6, loc="lower right")
     fig.tight_layout()
@@ -138,8 +169,9 @@ def table_map(table: np.ndarray, path: Path, title: str) -> Path:
     return path
 
 
-def lean_final_positions(trials: Sequence[dict[str, Any]], targets: Sequence[float], tolerance_m: float, path: Path,
-                         title: str) -> Path:
+def lean_final_positions(
+    trials: Sequence[dict[str, Any]], targets: Sequence[float], tolerance_m: float, path: Path, title: str
+) -> Path:
     """Final cart position of every trial, one panel row per target (fig. 3.11): scattered at first, then on
     the target as the knowledge improves. Greedy evaluation trials are marked."""
     n = len(targets)
@@ -170,8 +202,10 @@ def lean_traces(traces: dict[float, Sequence[Sequence[float]]], run_dir: Path, t
     """The greedy operations after learning: pendulum angle (fig. 3.12, ``pendulum_angle.png``) and cart
     position (fig. 3.13, ``cart_trajectory.png``) over time, one line per target."""
     out = []
-    for name, idx, ylabel, fname in (("pendulum angle", 2, "theta [rad]", "pendulum_angle.png"),
-                                     ("cart trajectory", 1, "x [m]", "cart_trajectory.png")):
+    for name, idx, ylabel, fname in (
+        ("pendulum angle", 2, "theta [rad]", "pendulum_angle.png"),
+        ("cart trajectory", 1, "x [m]", "cart_trajectory.png"),
+    ):
         fig, ax = _subplots(figsize=(6.4, 3.6))
         for x_t, tr in sorted(traces.items()):
             if not tr:
@@ -214,8 +248,9 @@ def _field(ax: Any, m: dict[str, Any], obstacles: bool = True) -> None:
     ax.grid(alpha=0.2)
 
 
-def robot_paths(m: dict[str, Any], paths: Sequence[Sequence[Sequence[float]]], path: Path, title: str,
-                obstacles: bool = True) -> Path:
+def robot_paths(
+    m: dict[str, Any], paths: Sequence[Sequence[Sequence[float]]], path: Path, title: str, obstacles: bool = True
+) -> Path:
     """Robot paths of training episodes on the field map (fig. 4.8 goal training, fig. 4.10 obstacle training)."""
     fig, ax = _subplots(figsize=(5.6, 5.6), dpi=110)
     _field(ax, m, obstacles)
@@ -249,7 +284,9 @@ def robot_tour(m: dict[str, Any], tour: Sequence[Sequence[float]], path: Path, t
 def robot_rewards(trials: Sequence[dict[str, Any]], path: Path, title: str) -> Path:
     """Accumulated reward per agent over the episodes of each phase (figs. 4.9, 4.11, 4.12b-c)."""
     fig, axes = _subplots(1, 3, figsize=(11.0, 3.4), dpi=110)
-    for ax, ph, name in zip(axes, ("goal", "obstacle", "eval"), ("goal training", "obstacle training", "evaluation"), strict=True):
+    for ax, ph, name in zip(
+        axes, ("goal", "obstacle", "eval"), ("goal training", "obstacle training", "evaluation"), strict=True
+    ):
         trs = [t for t in trials if t["phase"] == ph]
         if trs:
             ax.plot(np.cumsum([t["reward_goal"] for t in trs]), label="goal agent")
@@ -280,9 +317,16 @@ def robot_q_change(trials: Sequence[dict[str, Any]], path: Path, title: str) -> 
     return path
 
 
-def drone_paths(traces: Mapping[int, Sequence[Sequence[float]]], targets: Sequence[Sequence[float]],
-                obstacles: Sequence[Sequence[float]], start: Sequence[float], bounds_m: float, capture_m: float,
-                path: Path, title: str) -> Path:
+def drone_paths(
+    traces: Mapping[int, Sequence[Sequence[float]]],
+    targets: Sequence[Sequence[float]],
+    obstacles: Sequence[Sequence[float]],
+    start: Sequence[float],
+    bounds_m: float,
+    capture_m: float,
+    path: Path,
+    title: str,
+) -> Path:
     """The greedy paths to every target around the obstacles on one map (fig. 3.18). Axes: east (y) to the
     right, north (x) up, as a map of the NED frame; traces are (t, x, y, z, roll, pitch, yaw)."""
     from matplotlib.patches import Circle
@@ -342,7 +386,9 @@ def drone_windows(targets: Sequence[dict[str, Any]], path: Path, title: str) -> 
         w = lw["window"]
         xs = [(j + 1) * w for j in range(len(lw["successes"]))]
         a1.plot(xs, lw["successes"], marker=".", color=f"C{i}", label=f"T{i + 1}")
-        a2.plot(xs, [c + r for c, r in zip(lw["collisions"], lw["out_of_range"], strict=True)], marker=".", color=f"C{i}")
+        a2.plot(
+            xs, [c + r for c, r in zip(lw["collisions"], lw["out_of_range"], strict=True)], marker=".", color=f"C{i}"
+        )
     a1.set_ylabel("targets reached")
     a2.set_ylabel("collisions + out of range")
     a2.set_xlabel("learning episodes")

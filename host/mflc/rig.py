@@ -99,8 +99,10 @@ def rig_factory(kind: str) -> RigFactory:
     eps = [ep for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name == kind]
     if not eps:
         have = ", ".join(rig_kinds()) or "none"
-        raise ConfigError(f"no rig of kind {kind!r} is installed (installed: {have}); the simulator registers its "
-                          f"rigs under the entry-point group {ENTRY_POINT_GROUP!r}: pip install the project "
-                          "(pip install -e . in a checkout)")
+        raise ConfigError(
+            f"no rig of kind {kind!r} is installed (installed: {have}); the simulator registers its "
+            f"rigs under the entry-point group {ENTRY_POINT_GROUP!r}: pip install the project "
+            "(pip install -e . in a checkout)"
+        )
     factory = eps[0].load()
     return factory  # type: ignore[no-any-return]

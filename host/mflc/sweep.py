@@ -36,8 +36,9 @@ from mflc.errors import ConfigError, MflcError
 __all__ = ["SweepTask", "TARGETS", "parse_seeds", "robustness", "robustness_markdown", "run_sweep", "run_task"]
 
 #: wall-clock and machine-dependent keys of a summary: everything else of a run is deterministic
-VOLATILE_KEYS = frozenset({"wall_time_s", "sim_seconds_per_wall_second", "link", "faults", "firmware", "attempt",
-                           "worker", "run_dir"})
+VOLATILE_KEYS = frozenset(
+    {"wall_time_s", "sim_seconds_per_wall_second", "link", "faults", "firmware", "attempt", "worker", "run_dir"}
+)
 
 
 def parse_seeds(spec: str) -> list[int]:
@@ -78,7 +79,9 @@ class SweepTask:
         return Path(self.out) / self.experiment / f"seed-{self.seed}" / self.slug
 
 
-def run_task(task: SweepTask, runner: Callable[..., tuple[dict[str, Any], Path]], progress: Any = None) -> dict[str, Any]:
+def run_task(
+    task: SweepTask, runner: Callable[..., tuple[dict[str, Any], Path]], progress: Any = None
+) -> dict[str, Any]:
     """Runs one task here (in a Ray worker, or in this process) with ``runner`` (``mflc.cli.run_training``): the
     run's summary, plus where it ran.
 
@@ -92,12 +95,14 @@ def run_task(task: SweepTask, runner: Callable[..., tuple[dict[str, Any], Path]]
 
     run_dir = task.run_dir()
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "task.json").write_text(json.dumps({"task": asdict(task), "pid": os.getpid(),
-                                                   "host": socket.gethostname(), "started": time.time()}))
+    (run_dir / "task.json").write_text(
+        json.dumps({"task": asdict(task), "pid": os.getpid(), "host": socket.gethostname(), "started": time.time()})
+    )
     callbacks: list[Any] = []
     if progress is not None:
         # told, never waited for: a task blocked in ray.get gives its CPU back to Ray, which then starts another
         progress.start.remote(task.key)
+
         class _Report(Callback):
             def on_trial(self, trainer: Any, record: dict[str, Any]) -> None:
                 progress.report.remote(task.key, trainer.prog.trial)
@@ -108,9 +113,19 @@ def run_task(task: SweepTask, runner: Callable[..., tuple[dict[str, Any], Path]]
     ckpt = run_dir / "checkpoint.npz"
     if ckpt.exists():
         ckpt.unlink()
-    summary, _ = runner(task.experiment, task.firmware, trials=task.trials, seed=task.seed, out=run_dir,
-                              progress=False, quiet=True, pin="auto", overrides=task.overrides, callbacks=callbacks,
-                              figures=task.figures)
+    summary, _ = runner(
+        task.experiment,
+        task.firmware,
+        trials=task.trials,
+        seed=task.seed,
+        out=run_dir,
+        progress=False,
+        quiet=True,
+        pin="auto",
+        overrides=task.overrides,
+        callbacks=callbacks,
+        figures=task.figures,
+    )
     summary["run_dir"] = str(run_dir)
     summary["worker"] = {"pid": os.getpid(), "host": socket.gethostname()}
     return summary
@@ -133,8 +148,10 @@ class Target:
 
 
 def _d1_targets(_: dict[str, Any]) -> list[Target]:
-    return [Target("greedy success >= 95%", lambda s: (s.get("success_rate_greedy") or 0.0) >= 0.95),
-            Target("0 greedy constraint violations", lambda s: s.get("constraint_violations_greedy") == 0)]
+    return [
+        Target("greedy success >= 95%", lambda s: (s.get("success_rate_greedy") or 0.0) >= 0.95),
+        Target("0 greedy constraint violations", lambda s: s.get("constraint_violations_greedy") == 0),
+    ]
 
 
 def _d2_lean_targets(summary: dict[str, Any]) -> list[Target]:
@@ -145,8 +162,7 @@ def _d2_lean_targets(summary: dict[str, Any]) -> list[Target]:
         def ok(s: dict[str, Any], i: int = i, seed_s: float | None = seed_s) -> bool:
             r = s["targets"][i]
             e, st = r.get("final_error_m"), r.get("stabilise_s")
-            return (e is not None and e <= 0.05 and st is not None
-                    and (seed_s is None or st <= seed_s))
+            return e is not None and e <= 0.05 and st is not None and (seed_s is None or st <= seed_s)
 
         out.append(Target(f"x_T {t['x_T']:+.1f}: error <= 0.05 m, stable by the seed's time", ok))
     return out
@@ -160,8 +176,15 @@ TARGETS: dict[str, Callable[[dict[str, Any]], list[Target]]] = {"D1": _d1_target
 def _figures(s: dict[str, Any]) -> dict[str, float | None]:
     """The figures whose medians and spreads the table shows, per design."""
     if s.get("design", "D1") == "D1":
-        keys = ("success_rate_greedy", "success_rate_first_window", "constraint_violations_greedy",
-                "episodes_to_first_success", "swing_up_time_greedy_median_s", "trials", "wall_time_s")
+        keys = (
+            "success_rate_greedy",
+            "success_rate_first_window",
+            "constraint_violations_greedy",
+            "episodes_to_first_success",
+            "swing_up_time_greedy_median_s",
+            "trials",
+            "wall_time_s",
+        )
         return {k: s.get(k) for k in keys}
     if s.get("design") == "D2_LEAN":
         f: dict[str, float | None] = {}
@@ -196,7 +219,10 @@ def robustness(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
         all_pass = [s["seed"] for s in runs if all(t.passes(s) for t in targets)]
         figs = [_figures(s) for s in runs]
         table[exp] = {
-            "design": design, "seeds": [s["seed"] for s in runs], "passing": passing, "passing_all": all_pass,
+            "design": design,
+            "seeds": [s["seed"] for s in runs],
+            "passing": passing,
+            "passing_all": all_pass,
             "figures": {k: _stats(f.get(k) for f in figs) for k in figs[0]},
             "table_crc32": {str(s["seed"]): s.get("firmware_table_crc32") for s in runs},
         }
@@ -211,13 +237,23 @@ def _fmt(v: float | None) -> str:
 
 def robustness_markdown(doc: dict[str, Any]) -> list[str]:
     """The robustness table as Markdown lines (a section of the report)."""
-    lines = ["## Robustness over seeds", "",
-             f"Sweep of {len(doc['tasks'])} runs (`{doc['command']}`), firmware {doc['firmware']}, "
-             f"{doc['wall_time_s']:.0f} s wall on {doc['workers']} Ray workers"
-             + (f", {doc['retries']} task(s) retried" if doc.get("retries") else "") + ".", ""]
+    lines = [
+        "## Robustness over seeds",
+        "",
+        f"Sweep of {len(doc['tasks'])} runs (`{doc['command']}`), firmware {doc['firmware']}, "
+        f"{doc['wall_time_s']:.0f} s wall on {doc['workers']} Ray workers"
+        + (f", {doc['retries']} task(s) retried" if doc.get("retries") else "")
+        + ".",
+        "",
+    ]
     for exp, r in doc["table"].items():
         n = len(r["seeds"])
-        lines += [f"### {exp} (seeds {_seed_list(r['seeds'])})", "", "| target | seeds passing | which |", "|---|---|---|"]
+        lines += [
+            f"### {exp} (seeds {_seed_list(r['seeds'])})",
+            "",
+            "| target | seeds passing | which |",
+            "|---|---|---|",
+        ]
         for name, seeds in r["passing"].items():
             lines.append(f"| {name} | {len(seeds)} / {n} | {_seed_list(seeds) or '-'} |")
         lines.append(f"| **all targets** | **{len(r['passing_all'])} / {n}** | {_seed_list(r['passing_all']) or '-'} |")
@@ -289,12 +325,25 @@ def _init_ray(address: str | None, workers: int | None) -> Any:
     return ray
 
 
-def run_sweep(experiments: Sequence[str], seeds: Sequence[int], *, runner: Callable[..., tuple[dict[str, Any], Path]],
-              open_design: Callable[[str, int, Sequence[str]], Any], slug: str = "native", firmware: str = "native",
-              trials: int | None = None, overrides: Sequence[str] = (), out: Path = Path("runs/sweep"),
-              address: str | None = None, workers: int | None = None, max_retries: int = 3,
-              progress: bool = True, on_result: Callable[[dict[str, Any]], None] | None = None,
-              command: str = "", figures: bool = False) -> SweepResult:
+def run_sweep(
+    experiments: Sequence[str],
+    seeds: Sequence[int],
+    *,
+    runner: Callable[..., tuple[dict[str, Any], Path]],
+    open_design: Callable[[str, int, Sequence[str]], Any],
+    slug: str = "native",
+    firmware: str = "native",
+    trials: int | None = None,
+    overrides: Sequence[str] = (),
+    out: Path = Path("runs/sweep"),
+    address: str | None = None,
+    workers: int | None = None,
+    max_retries: int = 3,
+    progress: bool = True,
+    on_result: Callable[[dict[str, Any]], None] | None = None,
+    command: str = "",
+    figures: bool = False,
+) -> SweepResult:
     """Runs every (experiment, seed) as a Ray task and gathers the robustness table (written to
     ``out/sweep.json`` and ``out/sweep.md``). ``runner`` trains one run (``mflc.cli.run_training``),
     ``open_design(experiment, seed, overrides)`` checks an experiment and returns its adapter (the CLI's), ``slug``
@@ -305,20 +354,36 @@ def run_sweep(experiments: Sequence[str], seeds: Sequence[int], *, runner: Calla
     if not seeds:
         raise ConfigError("mflc sweep: no seed given")
     if firmware.removeprefix("faults:").split("?")[0].split(":")[0] not in ("native", "inproc", "qemu"):
-        raise ConfigError(f"mflc sweep --firmware {firmware}: each task starts a firmware of its own, so a sweep "
-                          "runs on native, inproc or qemu (a board's connection string is one firmware: use mflc train)")
+        raise ConfigError(
+            f"mflc sweep --firmware {firmware}: each task starts a firmware of its own, so a sweep "
+            "runs on native, inproc or qemu (a board's connection string is one firmware: use mflc train)"
+        )
     for exp in experiments:  # a bad file or override fails here, before any worker starts
         open_design(exp, seeds[0], overrides)
     out = Path(out).resolve()
-    tasks = [SweepTask(e, s, firmware, trials, tuple(overrides), str(out), slug, figures) for e in experiments
-             for s in seeds]
+    tasks = [
+        SweepTask(e, s, firmware, trials, tuple(overrides), str(out), slug, figures) for e in experiments for s in seeds
+    ]
 
     started_here = not _ray_running()
     ray = _init_ray(address, workers)
     try:
-        return _sweep(ray, tasks, experiments, seeds, runner=runner, open_design=open_design, firmware=firmware,
-                      trials=trials, overrides=overrides, out=out, max_retries=max_retries, progress=progress,
-                      on_result=on_result, command=command)
+        return _sweep(
+            ray,
+            tasks,
+            experiments,
+            seeds,
+            runner=runner,
+            open_design=open_design,
+            firmware=firmware,
+            trials=trials,
+            overrides=overrides,
+            out=out,
+            max_retries=max_retries,
+            progress=progress,
+            on_result=on_result,
+            command=command,
+        )
     finally:
         if started_here:
             ray.shutdown()
@@ -332,10 +397,23 @@ def _ray_running() -> bool:
     return bool(ray.is_initialized())
 
 
-def _sweep(ray: Any, tasks: list[SweepTask], experiments: Sequence[str], seeds: Sequence[int], *,
-           runner: Callable[..., Any], open_design: Callable[..., Any], firmware: str,
-           trials: int | None, overrides: Sequence[str], out: Path, max_retries: int, progress: bool,
-           on_result: Callable[[dict[str, Any]], None] | None, command: str) -> SweepResult:
+def _sweep(
+    ray: Any,
+    tasks: list[SweepTask],
+    experiments: Sequence[str],
+    seeds: Sequence[int],
+    *,
+    runner: Callable[..., Any],
+    open_design: Callable[..., Any],
+    firmware: str,
+    trials: int | None,
+    overrides: Sequence[str],
+    out: Path,
+    max_retries: int,
+    progress: bool,
+    on_result: Callable[[dict[str, Any]], None] | None,
+    command: str,
+) -> SweepResult:
     n_workers = int(ray.cluster_resources().get("CPU", 1))
 
     @ray.remote
@@ -395,17 +473,35 @@ def _sweep(ray: Any, tasks: list[SweepTask], experiments: Sequence[str], seeds: 
     attempts = ray.get(prog.attempts_of.remote())
     for s in summaries:
         s["attempt"] = attempts.get(f"{s['experiment']}/seed-{s['seed']}", 1)
-    summaries.sort(key=lambda s: (experiments.index(s["experiment"]) if s["experiment"] in experiments else 0,
-                                  s["seed"]))
+    summaries.sort(
+        key=lambda s: (experiments.index(s["experiment"]) if s["experiment"] in experiments else 0, s["seed"])
+    )
     table = robustness(summaries)
     res = SweepResult(summaries, table, wall, retries)
-    doc = {"command": command or "mflc sweep " + " ".join(experiments), "firmware": firmware,
-           "experiments": list(experiments), "seeds": list(seeds), "trials": trials, "overrides": list(overrides),
-           "workers": n_workers, "wall_time_s": wall, "retries": retries,
-           "tasks": [{"experiment": s["experiment"], "seed": s["seed"], "run_dir": s.get("run_dir"),
-                      "firmware_table_crc32": s.get("firmware_table_crc32"), "wall_time_s": s.get("wall_time_s"),
-                      "worker": s.get("worker"), "attempt": s.get("attempt")} for s in summaries],
-           "table": table}
+    doc = {
+        "command": command or "mflc sweep " + " ".join(experiments),
+        "firmware": firmware,
+        "experiments": list(experiments),
+        "seeds": list(seeds),
+        "trials": trials,
+        "overrides": list(overrides),
+        "workers": n_workers,
+        "wall_time_s": wall,
+        "retries": retries,
+        "tasks": [
+            {
+                "experiment": s["experiment"],
+                "seed": s["seed"],
+                "run_dir": s.get("run_dir"),
+                "firmware_table_crc32": s.get("firmware_table_crc32"),
+                "wall_time_s": s.get("wall_time_s"),
+                "worker": s.get("worker"),
+                "attempt": s.get("attempt"),
+            }
+            for s in summaries
+        ],
+        "table": table,
+    }
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep.json").write_text(json.dumps(doc, indent=2) + "\n")
     (out / "sweep.md").write_text("\n".join(robustness_markdown(doc)) + "\n")

@@ -67,8 +67,9 @@ class PoseFilterParams:
     def __post_init__(self) -> None:
         for name in ("accel_std_mps2", "angular_accel_std_radps2", "position_std_m", "heading_std_rad"):
             if not getattr(self, name) > 0:
-                raise ConfigError(f"filter.{name}: must be > 0 (a Kalman filter needs positive noise), "
-                                  f"got {getattr(self, name)}")
+                raise ConfigError(
+                    f"filter.{name}: must be > 0 (a Kalman filter needs positive noise), got {getattr(self, name)}"
+                )
         if self.latency_s < 0:
             raise ConfigError(f"filter.latency_s: must be >= 0, got {self.latency_s}")
 
@@ -87,13 +88,13 @@ class PoseFilter:
         kf.F = np.kron(np.eye(3), f1)
         kf.H = np.zeros((3, 6))
         kf.H[0, 0] = kf.H[1, 2] = kf.H[2, 4] = 1.0
-        q_lin = Q_discrete_white_noise(2, dt=dt_s, var=p.accel_std_mps2 ** 2)
-        q_ang = Q_discrete_white_noise(2, dt=dt_s, var=p.angular_accel_std_radps2 ** 2)
+        q_lin = Q_discrete_white_noise(2, dt=dt_s, var=p.accel_std_mps2**2)
+        q_ang = Q_discrete_white_noise(2, dt=dt_s, var=p.angular_accel_std_radps2**2)
         kf.Q = np.zeros((6, 6))
         kf.Q[0:2, 0:2] = q_lin
         kf.Q[2:4, 2:4] = q_lin
         kf.Q[4:6, 4:6] = q_ang
-        kf.R = np.diag([p.position_std_m ** 2, p.position_std_m ** 2, p.heading_std_rad ** 2])
+        kf.R = np.diag([p.position_std_m**2, p.position_std_m**2, p.heading_std_rad**2])
         self.kf = kf
         self.started = False
         self.updates = 0
@@ -102,7 +103,7 @@ class PoseFilter:
         """Starts at ``pose`` at rest, with the measurement's uncertainty."""
         p = self.params
         self.kf.x = np.array([pose[0], 0.0, pose[1], 0.0, wrap(float(pose[2])), 0.0]).reshape(6, 1)
-        self.kf.P = np.diag([p.position_std_m ** 2, 0.01, p.position_std_m ** 2, 0.01, p.heading_std_rad ** 2, 0.01])
+        self.kf.P = np.diag([p.position_std_m**2, 0.01, p.position_std_m**2, 0.01, p.heading_std_rad**2, 0.01])
         self.started = True
         self.updates = 0
 

@@ -18,11 +18,23 @@ from mflc.designs.base import Design, Progress, TableSpec, TrialPlan, trial_seed
 from mflc.errors import ConfigError
 from mflc.learning.experiment import design_of, read_toml
 
-__all__ = ["DESIGNS", "EXPERIMENTS", "Design", "Progress", "TableSpec", "TrialPlan", "find_experiment", "load", "parse",
-           "trial_seed"]
+__all__ = [
+    "DESIGNS",
+    "EXPERIMENTS",
+    "Design",
+    "Progress",
+    "TableSpec",
+    "TrialPlan",
+    "find_experiment",
+    "load",
+    "parse",
+    "trial_seed",
+]
 
 #: the seed's experiment files
-EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"  # the package data (a symlink to experiments/ in a checkout)
+EXPERIMENTS = (
+    Path(__file__).resolve().parents[1] / "experiments"
+)  # the package data (a symlink to experiments/ in a checkout)
 
 
 def find_experiment(name: str) -> Path:
@@ -96,7 +108,12 @@ def set_key(doc: dict[str, Any], assignment: str, where: str = "<experiment>") -
     from mflc.learning.experiment import RIG_TABLES
 
     *head, last = key.split(".")
-    free = bool(head) and head[0] in (*RIG_TABLES, "map", "tracker", "filter")  # the rig's tables may gain keys (the rig factory checks them)
+    free = bool(head) and head[0] in (
+        *RIG_TABLES,
+        "map",
+        "tracker",
+        "filter",
+    )  # the rig's tables may gain keys (the rig factory checks them)
     cur = doc
     for h in head:
         nxt = cur.get(h)

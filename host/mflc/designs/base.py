@@ -79,16 +79,24 @@ class GroundView:
 
 #: the drone's rig (obs = x, y, z, vx, vy, vz, roll, pitch, yaw, NED as its telemetry decodes): the learning is
 #: a second component beside the MAVLink vehicle, and shows the pose it trains on
-DRONE_VIEW = GroundView("QUADROTOR", attitude=(("roll", 6), ("pitch", 7), ("yaw", 8)),
-                        position=(("x", 0), ("y", 1), ("z", 2), ("vx", 3), ("vy", 4), ("vz", 5)), has_vehicle=True)
+DRONE_VIEW = GroundView(
+    "QUADROTOR",
+    attitude=(("roll", 6), ("pitch", 7), ("yaw", 8)),
+    position=(("x", 0), ("y", 1), ("z", 2), ("vx", 3), ("vy", 4), ("vz", 5)),
+    has_vehicle=True,
+)
 
 #: the mobile robot (obs = x, y, heading, the true pose on the field): heading as yaw, the field's x, y as north, east
 ROBOT_VIEW = GroundView("GROUND_ROVER", attitude=(("yaw", 2),), position=(("x", 0), ("y", 1)))
 
 #: the cart-pendulum (obs = x, xdot, theta, omega): the pendulum's angle as pitch (0 upright, +-pi hanging), the
 #: cart along the track as north
-CART_VIEW = GroundView("GROUND_ROVER", attitude=(("pitch", 2), ("pitchspeed", 3)), position=(("x", 0), ("vx", 1)),
-                       guard_flags=int(M.ActCartFlags.GUARD))
+CART_VIEW = GroundView(
+    "GROUND_ROVER",
+    attitude=(("pitch", 2), ("pitchspeed", 3)),
+    position=(("x", 0), ("vx", 1)),
+    guard_flags=int(M.ActCartFlags.GUARD),
+)
 
 
 @dataclass(frozen=True)
@@ -243,7 +251,9 @@ class Design(ABC):
     realtime_capable: ClassVar[bool] = False
 
     @abstractmethod
-    def end_trial(self, k: int, ended: M.ExperienceMsg | None, plan: TrialPlan, prog: Progress) -> dict[str, Any] | None:
+    def end_trial(
+        self, k: int, ended: M.ExperienceMsg | None, plan: TrialPlan, prog: Progress
+    ) -> dict[str, Any] | None:
         """The record of trial k (``ended``: its terminal EXPERIENCE, None when the rig needed a reset without
         one); None when there was no trial to record."""
 

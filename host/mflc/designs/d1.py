@@ -23,8 +23,15 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mflc.designs.base import CART_VIEW, Design, Progress, TableSpec, TrialPlan, Tunable
-from mflc.learning.d1 import (D1Config, Interval, Recognition, d1_reward, initial_knowledge, learning_progress,
-                              trial_policy)
+from mflc.learning.d1 import (
+    D1Config,
+    Interval,
+    Recognition,
+    d1_reward,
+    initial_knowledge,
+    learning_progress,
+    trial_policy,
+)
 from mflc.learning.d1_params import firmware_params
 from mflc.learning.rules import substitute_target_update
 from mflc.protocol import messages as M
@@ -34,11 +41,20 @@ __all__ = ["D1", "disc_hash_d1"]
 
 FRAC_BITS = 12
 _EV = M.ExperienceEvents
-EV_SUCCESS, EV_CART, EV_TIP, EV_RANGE, EV_OVERSPEED = (int(_EV.SUCCESS), int(_EV.CART), int(_EV.TIP),
-                                                       int(_EV.RANGE), int(_EV.OVER_SPEED))
+EV_SUCCESS, EV_CART, EV_TIP, EV_RANGE, EV_OVERSPEED = (
+    int(_EV.SUCCESS),
+    int(_EV.CART),
+    int(_EV.TIP),
+    int(_EV.RANGE),
+    int(_EV.OVER_SPEED),
+)
 _RESET_FLAGS = int(M.ActCartFlags.WAIT_RESET | M.ActCartFlags.GUARD)
-_SWING, _INVERTED, _INIT, _SAFE = (int(M.Section.SWING), int(M.Section.INVERTED), int(M.Section.INIT),
-                                   int(M.Section.SAFE))
+_SWING, _INVERTED, _INIT, _SAFE = (
+    int(M.Section.SWING),
+    int(M.Section.INVERTED),
+    int(M.Section.INIT),
+    int(M.Section.SAFE),
+)
 #: trial end reasons as results.json names them
 REASONS = {r.value: r.name.lower() for r in M.D1Reason}
 
@@ -63,9 +79,11 @@ class D1(Design):
     firmware_design = M.Design.D1_SWINGUP
     rig_kind: ClassVar[str] = "cart"
     ground_view = CART_VIEW
-    tunables = (Tunable("LRN_ALPHA", "alpha", 0.0, 1.0, doc="learning rate of eq. 2.2"),
-                Tunable("LRN_GAMMA", "gamma", 0.0, 0.999, doc="discount of eq. 2.2"),
-                Tunable("LRN_EPSILON", "epsilon", 0.0, 1.0, doc="exploration of an epsilon-greedy policy"))
+    tunables = (
+        Tunable("LRN_ALPHA", "alpha", 0.0, 1.0, doc="learning rate of eq. 2.2"),
+        Tunable("LRN_GAMMA", "gamma", 0.0, 0.999, doc="discount of eq. 2.2"),
+        Tunable("LRN_EPSILON", "epsilon", 0.0, 1.0, doc="exploration of an epsilon-greedy policy"),
+    )
 
     def __init__(self, cfg: D1Config, seed: int | None = None) -> None:
         super().__init__(cfg, cfg.seed if seed is None else seed)
@@ -75,12 +93,14 @@ class D1(Design):
         self.q0 = self.q.copy()
         self.restarts_each_trial = cfg.mode == "episodes"  # type: ignore[misc]
         # host-side watchdog: a trial that reports no end within its limits plus margin is ended by EPISODE end
-        self.watchdog_ticks = int((cfg.episode_time_limit_s + cfg.success_hold_s + cfg.init_time_limit_s + 5.0)
-                                  / cfg.dt_s)
+        self.watchdog_ticks = int(
+            (cfg.episode_time_limit_s + cfg.success_hold_s + cfg.init_time_limit_s + 5.0) / cfg.dt_s
+        )
         # the rail ends beyond the learning range (as the float reference, which ends a trial at the range),
         # unless the experiment file says where they are
-        self.track_limit_m = float(cfg.plant_overrides.get("track_limit_m",
-                                                           max(abs(v) for v in cfg.learning_range_m) + 0.5))
+        self.track_limit_m = float(
+            cfg.plant_overrides.get("track_limit_m", max(abs(v) for v in cfg.learning_range_m) + 0.5)
+        )
         self.cart_trace: list[tuple[float, float, float]] = []  # (t, x, theta) of the last successful greedy trial
         # bookkeeping that runs across trials (the section the firmware reported last, ...)
         self._prev_section = -1
@@ -143,8 +163,12 @@ class D1(Design):
         # (mflc.learning.d1.trial_policy, as the float reference schedules it)
         policy = trial_policy(self.cfg, k, prog.sim_time_s)
         self._phase = "learning" if self._learning(k, prog) else "eval"
-        return TrialPlan(policy, self.cfg.epsilon, learn=self.cfg.eval_learning or self._phase == "learning",
-                         reset_options={"state": list(self.cfg.initial_state)})
+        return TrialPlan(
+            policy,
+            self.cfg.epsilon,
+            learn=self.cfg.eval_learning or self._phase == "learning",
+            reset_options={"state": list(self.cfg.initial_state)},
+        )
 
     def learns(self, k: int, plan: TrialPlan, prog: Progress) -> bool:
         # the learning phase can end mid-trial in continuous mode (learning_time_s): decided per record
@@ -204,9 +228,13 @@ class D1(Design):
         prev_swing = self._prev_swing
         terminal = e.next_action == M.ACTION_TERMINAL
         reason = r.reason
-        iv = Interval(swing_max_rad=r.swing_max, over_speed=bool(e.events & EV_OVERSPEED),
-                      captured=bool(e.events & EV_SUCCESS), constraint=bool(e.events & (EV_CART | EV_TIP | EV_RANGE)),
-                      timeout=terminal and reason in (M.D1Reason.RENEWALS, M.D1Reason.TIME))
+        iv = Interval(
+            swing_max_rad=r.swing_max,
+            over_speed=bool(e.events & EV_OVERSPEED),
+            captured=bool(e.events & EV_SUCCESS),
+            constraint=bool(e.events & (EV_CART | EV_TIP | EV_RANGE)),
+            timeout=terminal and reason in (M.D1Reason.RENEWALS, M.D1Reason.TIME),
+        )
         if terminal and reason == M.D1Reason.FELL:
             reward = cfg.reward_over_speed * cfg.reward_r
         else:
@@ -217,29 +245,49 @@ class D1(Design):
             pass  # a trial ended from outside between a renewal and its decision: no decision to update
         elif learn and not (terminal and reason == M.D1Reason.TIME and cfg.reward_timeout == 0.0):
             bootstrap = not terminal or reason == M.D1Reason.RENEWALS or cfg.bootstrap_terminal
-            substitute_target_update(self.q, e.state, e.action, reward, e.next_state if bootstrap else None,
-                                     cfg.alpha, cfg.gamma)
+            substitute_target_update(
+                self.q, e.state, e.action, reward, e.next_state if bootstrap else None, cfg.alpha, cfg.gamma
+            )
             changed.append((0, e.state, e.action))
         if cfg.swing_reference == "previous" or r.swing_max > prev_swing:
             self._prev_swing = r.swing_max
         return changed
 
-    def end_trial(self, k: int, ended: M.ExperienceMsg | None, plan: TrialPlan, prog: Progress) -> dict[str, Any] | None:
+    def end_trial(
+        self, k: int, ended: M.ExperienceMsg | None, plan: TrialPlan, prog: Progress
+    ) -> dict[str, Any] | None:
         dur = prog.sim_time_s - self._t_start
         if ended is not None:
             r = M.D1SwingupRaw.of(ended.raw)
-            return {"k": k, "policy": plan.policy, "phase": self._trial_phase, "success": bool(ended.events & EV_SUCCESS),
-                    "reason": REASONS.get(int(r.reason), "?"), "t_start_s": self._t_start, "duration_s": dur,
-                    "renewals": int(r.decisions),
-                    "violations": max(self._violations, 1 if ended.events & (EV_CART | EV_TIP) else 0),
-                    "x_target_final": r.x_target, "init_violations": 0}
+            return {
+                "k": k,
+                "policy": plan.policy,
+                "phase": self._trial_phase,
+                "success": bool(ended.events & EV_SUCCESS),
+                "reason": REASONS.get(int(r.reason), "?"),
+                "t_start_s": self._t_start,
+                "duration_s": dur,
+                "renewals": int(r.decisions),
+                "violations": max(self._violations, 1 if ended.events & (EV_CART | EV_TIP) else 0),
+                "x_target_final": r.x_target,
+                "init_violations": 0,
+            }
         if self._in_trial:
             # the rig needs a reset in the middle of a trial and the firmware sent no terminal record: the trial
             # ends here, unrewarded, so that it is not run again from the same seed
-            return {"k": k, "policy": plan.policy, "phase": self._trial_phase, "success": False, "reason": "guard",
-                    "t_start_s": self._t_start,
-                    "duration_s": dur, "renewals": 0, "violations": self._violations, "x_target_final": self._x_now,
-                    "init_violations": 0}
+            return {
+                "k": k,
+                "policy": plan.policy,
+                "phase": self._trial_phase,
+                "success": False,
+                "reason": "guard",
+                "t_start_s": self._t_start,
+                "duration_s": dur,
+                "renewals": 0,
+                "violations": self._violations,
+                "x_target_final": self._x_now,
+                "init_violations": 0,
+            }
         return None
 
     def trial_finished(self, record: dict[str, Any], prog: Progress) -> None:
@@ -257,26 +305,54 @@ class D1(Design):
 
         cfg = self.cfg
         plots.success_curve([summary], run_dir / "success_rate.png", f"{cfg.name}: success rate")
-        plots.knowledge_maps(self.q0, self.q, self.rec.n_x, self.rec.n_w, self.rec.dx, run_dir / "knowledge.png",
-                             f"{cfg.name}: knowledge before / after")
-        plots.cart_movement(self.cart_trace, run_dir / "cart_movement.png",
-                            f"{cfg.name}: successful greedy swing-up", cfg.cart_interval_m)
+        plots.knowledge_maps(
+            self.q0,
+            self.q,
+            self.rec.n_x,
+            self.rec.n_w,
+            self.rec.dx,
+            run_dir / "knowledge.png",
+            f"{cfg.name}: knowledge before / after",
+        )
+        plots.cart_movement(
+            self.cart_trace,
+            run_dir / "cart_movement.png",
+            f"{cfg.name}: successful greedy swing-up",
+            cfg.cart_interval_m,
+        )
         first_greedy = next((t["k"] for t in prog.trials if phase(cfg, t) == "eval"), None)
         cp, kp = prog.extra.get("constraint_points", []), prog.extra.get("capture_points", [])
-        (run_dir / "areas.json").write_text(json.dumps({"constraint_points": cp, "capture_points": kp,
-                                                        "first_greedy_trial": first_greedy}))
-        plots.areas(cp, kp, run_dir / "areas.png", f"{cfg.name}: success and constraint areas", cfg.pole_length_m,
-                    cfg.cart_interval_m, cfg.tip_boxes, first_greedy)
+        (run_dir / "areas.json").write_text(
+            json.dumps({"constraint_points": cp, "capture_points": kp, "first_greedy_trial": first_greedy})
+        )
+        plots.areas(
+            cp,
+            kp,
+            run_dir / "areas.png",
+            f"{cfg.name}: success and constraint areas",
+            cfg.pole_length_m,
+            cfg.cart_interval_m,
+            cfg.tip_boxes,
+            first_greedy,
+        )
 
     def describe(self) -> str:
         cfg = self.cfg
-        n = (f"{cfg.episodes_learning}+{cfg.episodes_eval} episodes" if cfg.mode == "episodes"
-             else f"{cfg.total_time_s:g} s continuous")
+        n = (
+            f"{cfg.episodes_learning}+{cfg.episodes_eval} episodes"
+            if cfg.mode == "episodes"
+            else f"{cfg.total_time_s:g} s continuous"
+        )
         return f"D1 subject {cfg.subject}  {n}"
 
     #: the summary keys `mflc eval` prints
-    eval_keys = ("trials", "success_rate_greedy", "constraint_violations_greedy", "swing_up_time_greedy_median_s",
-                 "reasons")
+    eval_keys = (
+        "trials",
+        "success_rate_greedy",
+        "constraint_violations_greedy",
+        "swing_up_time_greedy_median_s",
+        "reasons",
+    )
 
     def for_evaluation(self, n_trials: int) -> D1:
         """The same experiment with its knowledge, run greedily for ``n_trials`` without learning."""
@@ -293,7 +369,7 @@ class D1(Design):
 
 
 def phase(cfg: D1Config, trial: Mapping[str, Any]) -> str:
-    """"learning" or "eval" (the greedy phase): a greedy rehearsal belongs to the learning phase. Records written
+    """ "learning" or "eval" (the greedy phase): a greedy rehearsal belongs to the learning phase. Records written
     before trials carried their phase are classified by their policy."""
     return trial.get("phase") or ("eval" if trial["policy"] == cfg.eval_policy else "learning")
 

@@ -95,7 +95,7 @@ _OPTIONAL = {"mavlink.out": "udpout:127.0.0.1:14550"}
 def parse_d2_drone(doc: dict[str, Any], where: str = "<experiment>") -> D2DroneConfig:
     """Validates a D2_DRONE experiment document; ConfigError names the offending key."""
     if X.design_of(doc, where) != "D2_DRONE":
-        raise ConfigError(f"{where}: experiment.design: must be \"D2_DRONE\"")
+        raise ConfigError(f'{where}: experiment.design: must be "D2_DRONE"')
     start = doc.get("arena", {}).get("start")
     if not (isinstance(start, list) and len(start) == 2 and all(isinstance(v, (int, float)) for v in start)):
         raise ConfigError(f"{where}: arena.start: must be [x, y] in m, got {start!r}")
@@ -145,8 +145,12 @@ class D2Drone(Design):
     # ------------------------------------------------------------------ knowledge and firmware
     @property
     def tables(self) -> list[TableSpec]:
-        return [TableSpec(t, self.n_states, self.n_actions, self._hash, FRAC_BITS, sparse=True,
-                          default_value=self.cfg.initial_q) for t in range(3)]
+        return [
+            TableSpec(
+                t, self.n_states, self.n_actions, self._hash, FRAC_BITS, sparse=True, default_value=self.cfg.initial_q
+            )
+            for t in range(3)
+        ]
 
     def table(self, table_id: int) -> np.ndarray:
         return self.q[self.current, table_id]
@@ -165,9 +169,12 @@ class D2Drone(Design):
 
     def rig_spec(self) -> dict[str, Any]:
         c = self.cfg
-        return {"vehicle": dict(c.plant_overrides), "sensors": dict(c.sensors),
-                "arena": {"bounds_m": c.bounds_m, "obstacles": [list(o) for o in c.obstacles]},
-                "mavlink": {"transport": c.transport, "out": c.mavlink_out}}
+        return {
+            "vehicle": dict(c.plant_overrides),
+            "sensors": dict(c.sensors),
+            "arena": {"bounds_m": c.bounds_m, "obstacles": [list(o) for o in c.obstacles]},
+            "mavlink": {"transport": c.transport, "out": c.mavlink_out},
+        }
 
     def firmware_params(self, rig: Any) -> dict[str, float]:
         c = self.cfg
@@ -199,9 +206,14 @@ class D2Drone(Design):
         learning = j < c.episodes_per_target
         new_target = t != self.current
         self.current = t
-        return TrialPlan(c.policy if learning else c.eval_policy, c.epsilon, target=c.targets[t], learn=learning,
-                         reset_options={"position": list(c.start), "altitude_m": c.altitude_m},
-                         push_tables=new_target)
+        return TrialPlan(
+            c.policy if learning else c.eval_policy,
+            c.epsilon,
+            target=c.targets[t],
+            learn=learning,
+            reset_options={"position": list(c.start), "altitude_m": c.altitude_m},
+            push_tables=new_target,
+        )
 
     # ------------------------------------------------------------------ a trial
     def begin_trial(self, k: int, plan: TrialPlan, prog: Progress) -> None:
@@ -277,22 +289,37 @@ class D2Drone(Design):
         x, y = self._last_xy if self._last_xy is not None else c.start
         final = math.hypot(x - tx, y - ty)
         reached = self._captured_at is not None and self._event is None
-        return {"reached": reached, "time_s": None if self._captured_at is None else self._captured_at * 0.01,
-                "final_error_m": final, "collision": self._event == "collision", "out_of_range": self._event == "range",
-                "held": reached and final <= c.hold_tolerance_m}
+        return {
+            "reached": reached,
+            "time_s": None if self._captured_at is None else self._captured_at * 0.01,
+            "final_error_m": final,
+            "collision": self._event == "collision",
+            "out_of_range": self._event == "range",
+            "held": reached and final <= c.hold_tolerance_m,
+        }
 
-    def end_trial(self, k: int, ended: M.ExperienceMsg | None, plan: TrialPlan, prog: Progress) -> dict[str, Any] | None:
+    def end_trial(
+        self, k: int, ended: M.ExperienceMsg | None, plan: TrialPlan, prog: Progress
+    ) -> dict[str, Any] | None:
         c = self.cfg
         t, _ = self._where(k)
         out = self._outcome()
         tx, ty = c.targets[t]
-        rec: dict[str, Any] = {"k": k, "target": t, "goal": [tx, ty], "policy": plan.policy, "learning": plan.learn,
-                               **out, "path_length_m": self._path,
-                               "straight_line_m": math.hypot(tx - c.start[0], ty - c.start[1]),
-                               "min_obstacle_clearance_m": self._clear, "decisions": self._decisions,
-                               "reward": self._reward, "duration_s": prog.sim_time_s - self._t0,
-                               "reason": self._event or ("capture" if ended is not None and ended.events & _SUCCESS
-                                                         else "time")}
+        rec: dict[str, Any] = {
+            "k": k,
+            "target": t,
+            "goal": [tx, ty],
+            "policy": plan.policy,
+            "learning": plan.learn,
+            **out,
+            "path_length_m": self._path,
+            "straight_line_m": math.hypot(tx - c.start[0], ty - c.start[1]),
+            "min_obstacle_clearance_m": self._clear,
+            "decisions": self._decisions,
+            "reward": self._reward,
+            "duration_s": prog.sim_time_s - self._t0,
+            "reason": self._event or ("capture" if ended is not None and ended.events & _SUCCESS else "time"),
+        }
         return rec
 
     def trial_finished(self, record: dict[str, Any], prog: Progress) -> None:
@@ -309,55 +336,93 @@ class D2Drone(Design):
             learn = [r for r in trs if r["learning"]]
             ev = [r for r in trs if not r["learning"]]
             last = ev[-1] if ev else (trs[-1] if trs else None)
-            wins = [learn[i:i + window] for i in range(0, len(learn), window)]
+            wins = [learn[i : i + window] for i in range(0, len(learn), window)]
             entry: dict[str, Any] = {"goal": [tx, ty], "episodes": len(trs)}
-            for key in ("reached", "held", "time_s", "path_length_m", "straight_line_m", "min_obstacle_clearance_m",
-                        "final_error_m"):
+            for key in (
+                "reached",
+                "held",
+                "time_s",
+                "path_length_m",
+                "straight_line_m",
+                "min_obstacle_clearance_m",
+                "final_error_m",
+            ):
                 entry[key] = None if last is None else last[key]
             entry["collisions"] = 0 if last is None else int(last["collision"])
             entry["out_of_range"] = 0 if last is None else int(last["out_of_range"])
-            entry["learning"] = {"window": window,
-                                 "successes": [sum(r["reached"] for r in w) for w in wins],
-                                 "collisions": [sum(r["collision"] for r in w) for w in wins],
-                                 "out_of_range": [sum(r["out_of_range"] for r in w) for w in wins],
-                                 "first_success_episode": next((i for i, r in enumerate(learn) if r["reached"]), None)}
+            entry["learning"] = {
+                "window": window,
+                "successes": [sum(r["reached"] for r in w) for w in wins],
+                "collisions": [sum(r["collision"] for r in w) for w in wins],
+                "out_of_range": [sum(r["out_of_range"] for r in w) for w in wins],
+                "first_success_episode": next((i for i, r in enumerate(learn) if r["reached"]), None),
+            }
             targets.append(entry)
         reached = [t for t in targets if t["reached"] and t["held"]]
-        return {"experiment": c.name, "design": "D2_DRONE", "firmware": firmware, "seed": prog.seed,
-                "trials": len(prog.trials), "targets": targets,
-                "reached": len(reached), "collisions": sum(t["collisions"] for t in targets),
-                "out_of_range": sum(t["out_of_range"] for t in targets),
-                "sparse_fill": prog.extra.get("sparse_fill"), "sim_time_s": prog.sim_time_s, "ticks": prog.ticks,
-                "updates": prog.updates, "wall_time_s": wall_s,
-                "sim_seconds_per_wall_second": prog.sim_time_s / wall_s if wall_s > 0 else None,
-                "obstacles": [list(o) for o in c.obstacles], "start": list(c.start),
-                "success_definition": {"capture_m": c.capture_m, "hold_tolerance_m": c.hold_tolerance_m,
-                                       "at": "the end of the greedy episode"}}
+        return {
+            "experiment": c.name,
+            "design": "D2_DRONE",
+            "firmware": firmware,
+            "seed": prog.seed,
+            "trials": len(prog.trials),
+            "targets": targets,
+            "reached": len(reached),
+            "collisions": sum(t["collisions"] for t in targets),
+            "out_of_range": sum(t["out_of_range"] for t in targets),
+            "sparse_fill": prog.extra.get("sparse_fill"),
+            "sim_time_s": prog.sim_time_s,
+            "ticks": prog.ticks,
+            "updates": prog.updates,
+            "wall_time_s": wall_s,
+            "sim_seconds_per_wall_second": prog.sim_time_s / wall_s if wall_s > 0 else None,
+            "obstacles": [list(o) for o in c.obstacles],
+            "start": list(c.start),
+            "success_definition": {
+                "capture_m": c.capture_m,
+                "hold_tolerance_m": c.hold_tolerance_m,
+                "at": "the end of the greedy episode",
+            },
+        }
 
     def headline(self, s: dict[str, Any]) -> str:
         fill = s.get("sparse_fill") or {}
         fills = ", ".join(f"table {k}: {v['peak_records']}/{v['capacity']}" for k, v in fill.items())
-        return (f"{s['experiment']}: {s['reached']}/{len(s['targets'])} targets reached and held, "
-                f"{s['collisions']} collisions, {s['out_of_range']} out of range (greedy); {s['trials']} episodes, "
-                f"{s['sim_time_s']:.0f} s simulated in {s['wall_time_s']:.1f} s wall "
-                f"({s['sim_seconds_per_wall_second']:.0f}x real time); sparse fill (peak records/capacity) {fills}")
+        return (
+            f"{s['experiment']}: {s['reached']}/{len(s['targets'])} targets reached and held, "
+            f"{s['collisions']} collisions, {s['out_of_range']} out of range (greedy); {s['trials']} episodes, "
+            f"{s['sim_time_s']:.0f} s simulated in {s['wall_time_s']:.1f} s wall "
+            f"({s['sim_seconds_per_wall_second']:.0f}x real time); sparse fill (peak records/capacity) {fills}"
+        )
 
     def figures(self, prog: Progress, summary: dict[str, Any], run_dir: Path) -> None:
         from mflc import plots
 
         c = self.cfg
         (run_dir / "greedy_traces.json").write_text(json.dumps({str(t): tr for t, tr in self.eval_traces.items()}))
-        plots.drone_paths(self.eval_traces, c.targets, c.obstacles, c.start, c.bounds_m, c.capture_m,
-                          run_dir / "paths.png", f"{c.name}: greedy paths after learning (fig. 3.18)")
+        plots.drone_paths(
+            self.eval_traces,
+            c.targets,
+            c.obstacles,
+            c.start,
+            c.bounds_m,
+            c.capture_m,
+            run_dir / "paths.png",
+            f"{c.name}: greedy paths after learning (fig. 3.18)",
+        )
         for t, tr in self.eval_traces.items():
-            plots.drone_trace(tr, c.targets[t], run_dir / f"trace_target{t + 1}.png",
-                              f"{c.name}: target {t + 1} (fig. 3.19)")
-        plots.drone_windows(summary["targets"], run_dir / "windows.png", f"{c.name}: successes and collisions per window")
+            plots.drone_trace(
+                tr, c.targets[t], run_dir / f"trace_target{t + 1}.png", f"{c.name}: target {t + 1} (fig. 3.19)"
+            )
+        plots.drone_windows(
+            summary["targets"], run_dir / "windows.png", f"{c.name}: successes and collisions per window"
+        )
 
     def describe(self) -> str:
         c = self.cfg
-        return (f"D2 drone, {len(c.targets)} targets x ({c.episodes_per_target} + {c.eval_episodes} greedy) episodes "
-                f"of {c.episode_time_s:g} s among {len(c.obstacles)} obstacles")
+        return (
+            f"D2 drone, {len(c.targets)} targets x ({c.episodes_per_target} + {c.eval_episodes} greedy) episodes "
+            f"of {c.episode_time_s:g} s among {len(c.obstacles)} obstacles"
+        )
 
     eval_keys = ("trials", "targets")
 

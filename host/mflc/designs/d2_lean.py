@@ -22,8 +22,16 @@ import numpy as np
 from mflc.designs.base import CART_VIEW, Design, Progress, TableSpec, TrialPlan, Tunable
 from mflc.errors import ConfigError
 from mflc.learning import experiment as X
-from mflc.learning.d2_lean import (D2LeanConfig, Outcome, accel_update, credited, decel_update, greedy_index, outcome,
-                                   rewards)
+from mflc.learning.d2_lean import (
+    D2LeanConfig,
+    Outcome,
+    accel_update,
+    credited,
+    decel_update,
+    greedy_index,
+    outcome,
+    rewards,
+)
 from mflc.learning.recognition import disc_hash
 from mflc.protocol import messages as M
 from mflc.rig import Tick
@@ -32,8 +40,13 @@ __all__ = ["D2Lean", "SEED_TABLE_3_3", "parse_d2_lean"]
 
 FRAC_BITS = 12
 #: seed Table 3.3: x_T -> (theta_T1, theta_T2 [rad], V_out1, V_out2 [V], time until stabilisation [s])
-SEED_TABLE_3_3 = {-0.8: (-0.05, 0.05, 100, 80, 3.8), -0.3: (-0.05, 0.05, 80, 40, 1.2), 0.2: (0.05, -0.1, 80, 60, 2.8),
-                  0.5: (0.05, -0.1, 80, 20, 2.5), 0.8: (0.05, 0.0, 40, 100, 2.3)}
+SEED_TABLE_3_3 = {
+    -0.8: (-0.05, 0.05, 100, 80, 3.8),
+    -0.3: (-0.05, 0.05, 80, 40, 1.2),
+    0.2: (0.05, -0.1, 80, 60, 2.8),
+    0.5: (0.05, -0.1, 80, 20, 2.5),
+    0.8: (0.05, 0.0, 40, 100, 2.3),
+}
 _GUARD = int(M.ActCartFlags.GUARD)
 _FAILSAFE = int(M.ActCartFlags.FAILSAFE)
 
@@ -91,7 +104,7 @@ _SCHEMA: X.Schema = [
 def parse_d2_lean(doc: dict[str, Any], where: str = "<experiment>") -> D2LeanConfig:
     """Validates a D2_LEAN experiment document; ConfigError names the offending key."""
     if X.design_of(doc, where) != "D2_LEAN":
-        raise ConfigError(f"{where}: experiment.design: must be \"D2_LEAN\"")
+        raise ConfigError(f'{where}: experiment.design: must be "D2_LEAN"')
     v = X.parse_with(doc, _SCHEMA, where)
     v["plant_overrides"] = dict(doc.get("plant", {}))
     v["sensors"] = dict(doc.get("sensors", {}))
@@ -108,8 +121,9 @@ def parse_d2_lean(doc: dict[str, Any], where: str = "<experiment>") -> D2LeanCon
     lo, hi = cfg.track_guard_m
     for x_t in cfg.targets_m:
         if not lo < x_t < hi or abs(x_t) > 32.0:
-            raise ConfigError(f"{where}: schedule.targets_m: target {x_t} m is outside the track guard "
-                              f"{list(cfg.track_guard_m)}")
+            raise ConfigError(
+                f"{where}: schedule.targets_m: target {x_t} m is outside the track guard {list(cfg.track_guard_m)}"
+            )
     if cfg.operation_time_s <= cfg.stable_hold_s:
         raise ConfigError(f"{where}: success.stable_hold_s: must be shorter than schedule.operation_time_s")
     return cfg
@@ -124,9 +138,11 @@ class D2Lean(Design):
     restarts_each_trial: ClassVar[bool] = True
     realtime_capable: ClassVar[bool] = True
     ground_view = CART_VIEW
-    tunables = (Tunable("LRN_ALPHA", "alpha", 0.0, 1.0, doc="learning rate of eq. 3.1-3.2"),
-                Tunable("LRN_GAMMA", "gamma", 0.0, 0.999, doc="discount of eq. 3.1"),
-                Tunable("LRN_EPSILON", "epsilon", 0.0, 1.0, doc="exploration of the epsilon-greedy selection"))
+    tunables = (
+        Tunable("LRN_ALPHA", "alpha", 0.0, 1.0, doc="learning rate of eq. 3.1-3.2"),
+        Tunable("LRN_GAMMA", "gamma", 0.0, 0.999, doc="discount of eq. 3.1"),
+        Tunable("LRN_EPSILON", "epsilon", 0.0, 1.0, doc="exploration of the epsilon-greedy selection"),
+    )
 
     def __init__(self, cfg: D2LeanConfig, seed: int | None = None) -> None:
         super().__init__(cfg, cfg.seed if seed is None else seed)
@@ -204,8 +220,14 @@ class D2Lean(Design):
         learning = j < cfg.trials_per_target
         new_target = t != self.current
         self.current = t
-        return TrialPlan(cfg.policy if learning else cfg.eval_policy, cfg.epsilon, target=(cfg.targets_m[t], 0.0),
-                         learn=learning, reset_options={"state": list(cfg.initial_state)}, push_tables=new_target)
+        return TrialPlan(
+            cfg.policy if learning else cfg.eval_policy,
+            cfg.epsilon,
+            target=(cfg.targets_m[t], 0.0),
+            learn=learning,
+            reset_options={"state": list(cfg.initial_state)},
+            push_tables=new_target,
+        )
 
     # ------------------------------------------------------------------ a trial
     def begin_trial(self, k: int, plan: TrialPlan, prog: Progress) -> None:
@@ -242,8 +264,10 @@ class D2Lean(Design):
             self._sel0 = sel
             # a selection explored when it is not its table's greedy choice (the table the firmware chose from)
             nv = self.shape[1]
-            self._explored = (sel[0] * nv + sel[1] != greedy_index(self.q_acc[t]),
-                              e.next_state * nv + e.next_action != greedy_index(self.q_dec[t]))
+            self._explored = (
+                sel[0] * nv + sel[1] != greedy_index(self.q_acc[t]),
+                e.next_state * nv + e.next_action != greedy_index(self.q_dec[t]),
+            )
         if not learn or e.table_id > 1 or not credited(self.cfg, self._explored)[e.table_id]:
             return ()
         out = self._outcome()
@@ -257,21 +281,39 @@ class D2Lean(Design):
             decel_update(self.cfg, self.q_dec[t], sel, r_dec)
         return ((int(e.table_id), sel[0], sel[1]),)
 
-    def end_trial(self, k: int, ended: M.ExperienceMsg | None, plan: TrialPlan, prog: Progress) -> dict[str, Any] | None:
+    def end_trial(
+        self, k: int, ended: M.ExperienceMsg | None, plan: TrialPlan, prog: Progress
+    ) -> dict[str, Any] | None:
         cfg = self.cfg
         t, j = self._where(k)
         out = self._outcome()
-        rec: dict[str, Any] = {"k": k, "target": t, "x_target": cfg.targets_m[t], "policy": plan.policy,
-                               "learning": plan.learn, "success": bool(out.success and not self._guard),
-                               "final_x_m": out.final_x_m, "final_error_m": out.final_error_m,
-                               "stabilise_s": out.stabilise_s, "guard": self._guard,
-                               "duration_s": prog.sim_time_s - self._t0, "explored": list(self._explored),
-                               "reason": "time" if ended is not None else "reset"}
+        rec: dict[str, Any] = {
+            "k": k,
+            "target": t,
+            "x_target": cfg.targets_m[t],
+            "policy": plan.policy,
+            "learning": plan.learn,
+            "success": bool(out.success and not self._guard),
+            "final_x_m": out.final_x_m,
+            "final_error_m": out.final_error_m,
+            "stabilise_s": out.stabilise_s,
+            "guard": self._guard,
+            "duration_s": prog.sim_time_s - self._t0,
+            "explored": list(self._explored),
+            "reason": "time" if ended is not None else "reset",
+        }
         if ended is not None:
             r = M.D2LeanRaw.of(ended.raw)
-            rec.update({"theta_t1": None, "v_out1": None, "theta_t2": cfg.theta.value(ended.state),
-                        "v_out2": cfg.vout.value(ended.action), "accel_ticks": r.accel_ticks,
-                        "decel_ticks": r.decel_ticks})
+            rec.update(
+                {
+                    "theta_t1": None,
+                    "v_out1": None,
+                    "theta_t2": cfg.theta.value(ended.state),
+                    "v_out2": cfg.vout.value(ended.action),
+                    "accel_ticks": r.accel_ticks,
+                    "decel_ticks": r.decel_ticks,
+                }
+            )
             if self._sel0 is not None:
                 rec["theta_t1"] = cfg.theta.value(self._sel0[0])
                 rec["v_out1"] = cfg.vout.value(self._sel0[1])
@@ -284,8 +326,9 @@ class D2Lean(Design):
     def trial_finished(self, record: dict[str, Any], prog: Progress) -> None:
         self._sel0 = None
         if not record["learning"]:
-            self.eval_traces[record["target"]] = [(i * self.cfg.dt_s, x, th, v)
-                                                  for i, (x, th, _, v) in enumerate(self._trace, start=1)]
+            self.eval_traces[record["target"]] = [
+                (i * self.cfg.dt_s, x, th, v) for i, (x, th, _, v) in enumerate(self._trace, start=1)
+            ]
 
     # ------------------------------------------------------------------ results
     def summarise(self, prog: Progress, wall_s: float, firmware: str) -> dict[str, Any]:
@@ -298,60 +341,96 @@ class D2Lean(Design):
             last = ev[-1] if ev else (trs[-1] if trs else None)
             tail = learn[-50:]
             seed = SEED_TABLE_3_3.get(round(x_t, 3))
-            targets.append({
-                "x_T": x_t,
-                "trials": len(trs),
-                "final_error_m": None if last is None else last["final_error_m"],
-                "final_x_m": None if last is None else last["final_x_m"],
-                "stabilise_s": None if last is None else last["stabilise_s"],
-                "success_greedy": None if last is None else last["success"],
-                "theta_T_accel": None if last is None else last.get("theta_t1"),
-                "theta_T_decel": None if last is None else last.get("theta_t2"),
-                "v_out_accel": None if last is None else last.get("v_out1"),
-                "v_out_decel": None if last is None else last.get("v_out2"),
-                "success_rate_last_50": float(np.mean([r["success"] for r in tail])) if tail else None,
-                "first_success_trial": next((r["k"] - t * self.per_target for r in learn if r["success"]), None),
-                "guard_trips": sum(1 for r in trs if r["guard"]),
-                "seed_table_3_3": None if seed is None else {
-                    "theta_T_accel": seed[0], "theta_T_decel": seed[1], "v_out_accel": seed[2],
-                    "v_out_decel": seed[3], "stabilise_s": seed[4]},
-            })
-        return {"experiment": cfg.name, "design": "D2_LEAN", "firmware": firmware, "seed": prog.seed,
-                "trials": len(prog.trials), "targets": targets, "sim_time_s": prog.sim_time_s, "ticks": prog.ticks,
-                "updates": prog.updates, "watchdog_ends": prog.watchdog_ends, "wall_time_s": wall_s,
-                "sim_seconds_per_wall_second": prog.sim_time_s / wall_s if wall_s > 0 else None,
-                "success_definition": {"position_tolerance_m": cfg.position_tolerance_m,
-                                       "angle_tolerance_rad": cfg.angle_tolerance_rad,
-                                       "stable_hold_s": cfg.stable_hold_s}}
+            targets.append(
+                {
+                    "x_T": x_t,
+                    "trials": len(trs),
+                    "final_error_m": None if last is None else last["final_error_m"],
+                    "final_x_m": None if last is None else last["final_x_m"],
+                    "stabilise_s": None if last is None else last["stabilise_s"],
+                    "success_greedy": None if last is None else last["success"],
+                    "theta_T_accel": None if last is None else last.get("theta_t1"),
+                    "theta_T_decel": None if last is None else last.get("theta_t2"),
+                    "v_out_accel": None if last is None else last.get("v_out1"),
+                    "v_out_decel": None if last is None else last.get("v_out2"),
+                    "success_rate_last_50": float(np.mean([r["success"] for r in tail])) if tail else None,
+                    "first_success_trial": next((r["k"] - t * self.per_target for r in learn if r["success"]), None),
+                    "guard_trips": sum(1 for r in trs if r["guard"]),
+                    "seed_table_3_3": None
+                    if seed is None
+                    else {
+                        "theta_T_accel": seed[0],
+                        "theta_T_decel": seed[1],
+                        "v_out_accel": seed[2],
+                        "v_out_decel": seed[3],
+                        "stabilise_s": seed[4],
+                    },
+                }
+            )
+        return {
+            "experiment": cfg.name,
+            "design": "D2_LEAN",
+            "firmware": firmware,
+            "seed": prog.seed,
+            "trials": len(prog.trials),
+            "targets": targets,
+            "sim_time_s": prog.sim_time_s,
+            "ticks": prog.ticks,
+            "updates": prog.updates,
+            "watchdog_ends": prog.watchdog_ends,
+            "wall_time_s": wall_s,
+            "sim_seconds_per_wall_second": prog.sim_time_s / wall_s if wall_s > 0 else None,
+            "success_definition": {
+                "position_tolerance_m": cfg.position_tolerance_m,
+                "angle_tolerance_rad": cfg.angle_tolerance_rad,
+                "stable_hold_s": cfg.stable_hold_s,
+            },
+        }
 
     def headline(self, s: dict[str, Any]) -> str:
         parts = []
         for t in s["targets"]:
             e, st = t["final_error_m"], t["stabilise_s"]
-            parts.append(f"x_T {t['x_T']:+.1f}: error {'n/a' if e is None else f'{e:.3f}'} m, "
-                         f"stable {'never' if st is None else f'{st:.2f} s'}")
-        return (f"{s['experiment']}: {s['trials']} trials; " + "; ".join(parts)
-                + f"; {s['sim_time_s']:.0f} s simulated in {s['wall_time_s']:.1f} s wall "
-                f"({s['sim_seconds_per_wall_second']:.0f}x real time)")
+            parts.append(
+                f"x_T {t['x_T']:+.1f}: error {'n/a' if e is None else f'{e:.3f}'} m, "
+                f"stable {'never' if st is None else f'{st:.2f} s'}"
+            )
+        return (
+            f"{s['experiment']}: {s['trials']} trials; "
+            + "; ".join(parts)
+            + f"; {s['sim_time_s']:.0f} s simulated in {s['wall_time_s']:.1f} s wall "
+            f"({s['sim_seconds_per_wall_second']:.0f}x real time)"
+        )
 
     def figures(self, prog: Progress, summary: dict[str, Any], run_dir: Path) -> None:
         from mflc import plots
 
         cfg = self.cfg
-        (run_dir / "greedy_traces.json").write_text(json.dumps({str(cfg.targets_m[t]): tr
-                                                                for t, tr in self.eval_traces.items()}))
-        plots.lean_final_positions(prog.trials, cfg.targets_m, cfg.position_tolerance_m,
-                                   run_dir / "final_positions.png", f"{cfg.name}: final cart position per trial")
-        plots.lean_traces({cfg.targets_m[t]: tr for t, tr in self.eval_traces.items()}, run_dir,
-                          f"{cfg.name}: greedy operations after learning")
+        (run_dir / "greedy_traces.json").write_text(
+            json.dumps({str(cfg.targets_m[t]): tr for t, tr in self.eval_traces.items()})
+        )
+        plots.lean_final_positions(
+            prog.trials,
+            cfg.targets_m,
+            cfg.position_tolerance_m,
+            run_dir / "final_positions.png",
+            f"{cfg.name}: final cart position per trial",
+        )
+        plots.lean_traces(
+            {cfg.targets_m[t]: tr for t, tr in self.eval_traces.items()},
+            run_dir,
+            f"{cfg.name}: greedy operations after learning",
+        )
 
     def ground_values(self, prog: Progress) -> dict[str, float]:
         return {"x_target": float(self.cfg.targets_m[self.current])}  # the target x_T of the knowledge in use, m
 
     def describe(self) -> str:
         c = self.cfg
-        return (f"D2 lean, {len(c.targets_m)} targets x ({c.trials_per_target} + {c.eval_trials} greedy) trials "
-                f"of {c.operation_time_s:g} s")
+        return (
+            f"D2 lean, {len(c.targets_m)} targets x ({c.trials_per_target} + {c.eval_trials} greedy) trials "
+            f"of {c.operation_time_s:g} s"
+        )
 
     eval_keys = ("trials", "targets")
 
@@ -361,4 +440,3 @@ class D2Lean(Design):
         d = D2Lean(replace(self.cfg, trials_per_target=0, eval_trials=n_trials), self.seed)
         d.q_acc, d.q_dec = self.q_acc.copy(), self.q_dec.copy()
         return d
-

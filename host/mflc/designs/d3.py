@@ -89,7 +89,7 @@ RIG_KEYS = ("plant", "map", "tracker", "filter", "sensors")
 def parse_d3(doc: dict[str, Any], where: str = "<experiment>") -> L.D3Config:
     """Validates a D3 experiment document; ConfigError names the offending key."""
     if X.design_of(doc, where) != "D3":
-        raise ConfigError(f"{where}: experiment.design: must be \"D3\"")
+        raise ConfigError(f'{where}: experiment.design: must be "D3"')
     v = X.parse_with(doc, _SCHEMA, where, free=RIG_KEYS)
     v["map"] = dict(doc.get("map", {}))
     v["tracker"] = dict(doc.get("tracker", {}))
@@ -151,8 +151,10 @@ class D3(Design):
     def tables(self) -> list[TableSpec]:
         cfg = self.cfg
         acts = [cfg.rot, cfg.travel]
-        return [TableSpec(0, cfg.n_states(L.GOAL), cfg.n_actions, disc_hash([cfg.goal] * cfg.state_dims, acts)),
-                TableSpec(1, cfg.n_states(L.OBSTACLE), cfg.n_actions, disc_hash([cfg.obst] * cfg.state_dims, acts))]
+        return [
+            TableSpec(0, cfg.n_states(L.GOAL), cfg.n_actions, disc_hash([cfg.goal] * cfg.state_dims, acts)),
+            TableSpec(1, cfg.n_states(L.OBSTACLE), cfg.n_actions, disc_hash([cfg.obst] * cfg.state_dims, acts)),
+        ]
 
     def table(self, table_id: int) -> np.ndarray:
         return self.q_goal if table_id == 0 else self.q_obst
@@ -185,8 +187,12 @@ class D3(Design):
     def firmware_params(self, rig: Any) -> dict[str, float]:
         cfg = self.cfg
         p: dict[str, float] = {"design": int(self.firmware_design)}
-        for pre, ax in (("d3_g", cfg.goal_axis), ("d3_o", cfg.obst_axis), ("d3_rot", cfg.rot_axis),
-                        ("d3_tr", cfg.travel_axis)):
+        for pre, ax in (
+            ("d3_g", cfg.goal_axis),
+            ("d3_o", cfg.obst_axis),
+            ("d3_rot", cfg.rot_axis),
+            ("d3_tr", cfg.travel_axis),
+        ):
             p[f"{pre}_min"], p[f"{pre}_max"], p[f"{pre}_step"] = (float(v) for v in ax)
         p["d3_state_dims"] = cfg.state_dims
         p["d3_o_offset"] = cfg.obstacle_offset_m
@@ -221,21 +227,39 @@ class D3(Design):
         opts: dict[str, Any] = {"goal": list(goal)}
         if ph == "goal":
             opts.update(obstacles=False, random_start=True)
-            return TrialPlan(cfg.policy, cfg.epsilon_goal, target=goal, learn=True, reset_options=opts,
-                             params={"d3_agents": AGENTS[ph]})
+            return TrialPlan(
+                cfg.policy,
+                cfg.epsilon_goal,
+                target=goal,
+                learn=True,
+                reset_options=opts,
+                params={"d3_agents": AGENTS[ph]},
+            )
         if ph == "obstacle":
             if cfg.obstacle_start in ("random", "near"):
                 opts["random_start"] = True
             if cfg.obstacle_start == "near":  # within the obstacle agent's range of an obstacle
                 opts["near_obstacle_m"] = max(abs(cfg.obst_axis[0]), abs(cfg.obst_axis[1]))
-            return TrialPlan(cfg.policy, cfg.epsilon_obstacle, target=goal, learn=True, reset_options=opts,
-                             params={"d3_agents": AGENTS[ph]})
+            return TrialPlan(
+                cfg.policy,
+                cfg.epsilon_obstacle,
+                target=goal,
+                learn=True,
+                reset_options=opts,
+                params={"d3_agents": AGENTS[ph]},
+            )
         tour, g = divmod(j, n_goals)
         if g > 0 and self._last_pose is not None:
             opts["pose"] = list(self._last_pose)  # the tour goes on from where the previous goal's trial ended
         last_tour = tour == cfg.eval_tours - 1
-        return TrialPlan(cfg.eval_policy, cfg.eval_epsilon, target=goal, learn=cfg.eval_learns and not last_tour,
-                         reset_options=opts, params={"d3_agents": AGENTS[ph]})
+        return TrialPlan(
+            cfg.eval_policy,
+            cfg.eval_epsilon,
+            target=goal,
+            learn=cfg.eval_learns and not last_tour,
+            reset_options=opts,
+            params={"d3_agents": AGENTS[ph]},
+        )
 
     # ------------------------------------------------------------------ a trial
     def begin_trial(self, k: int, plan: TrialPlan, prog: Progress) -> None:
@@ -299,10 +323,20 @@ class D3(Design):
             self._sources_along.append((len(self._path), k))
         if e.events & _SUCCESS:
             self._reached = True
-        u = L.record_update(self.cfg, agent=k, goal_dist_prev_m=r.goal_dist_prev, goal_dist_m=r.goal_dist,
-                            obst_dist_m=r.obst_dist, raw_collision=bool(r.collision), success=bool(e.events & _SUCCESS),
-                            terminal=terminal, ended_by=self._end, phase=self._phase, next_state=int(e.next_state),
-                            obst_dist_prev_m=r.obst_dist_prev)
+        u = L.record_update(
+            self.cfg,
+            agent=k,
+            goal_dist_prev_m=r.goal_dist_prev,
+            goal_dist_m=r.goal_dist,
+            obst_dist_m=r.obst_dist,
+            raw_collision=bool(r.collision),
+            success=bool(e.events & _SUCCESS),
+            terminal=terminal,
+            ended_by=self._end,
+            phase=self._phase,
+            next_state=int(e.next_state),
+            obst_dist_prev_m=r.obst_dist_prev,
+        )
         if u is None:
             return ()
         reward, s_next = u
@@ -313,19 +347,38 @@ class D3(Design):
         done = L.updates(self.cfg, k, self.table(k), int(e.state), int(e.action), reward, s_next)
         return tuple((k, s, a) for s, a in done)
 
-    def end_trial(self, k: int, ended: M.ExperienceMsg | None, plan: TrialPlan, prog: Progress) -> dict[str, Any] | None:
+    def end_trial(
+        self, k: int, ended: M.ExperienceMsg | None, plan: TrialPlan, prog: Progress
+    ) -> dict[str, Any] | None:
         path = self._path
         length = float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(path, path[1:], strict=False)))
-        dq = [float(np.abs(self.q_goal - self._q_before[0]).sum()), float(np.abs(self.q_obst - self._q_before[1]).sum())]
+        dq = [
+            float(np.abs(self.q_goal - self._q_before[0]).sum()),
+            float(np.abs(self.q_obst - self._q_before[1]).sum()),
+        ]
         reason = self._end or ("field" if ended is None or not self._reached else "goal")
-        rec = {"k": k, "phase": self._phase, "index": self._j, "goal": self._j % len(self.goals),
-               "policy": plan.policy, "learning": plan.learn, "reached": self._reached, "collided": self._collided,
-               "collisions": self._contacts,
-               "reason": reason, "decisions": self._decisions, "duration_s": prog.sim_time_s - self._t0,
-               "path_length_m": length, "min_clearance_m": None if math.isinf(self._min_clear) else self._min_clear,
-               "reward_goal": self._rewards[0], "reward_obstacle": self._rewards[1],
-               "decisions_goal_agent": self._sources[0], "decisions_obstacle_agent": self._sources[1],
-               "q_change_goal": dq[0], "q_change_obstacle": dq[1]}
+        rec = {
+            "k": k,
+            "phase": self._phase,
+            "index": self._j,
+            "goal": self._j % len(self.goals),
+            "policy": plan.policy,
+            "learning": plan.learn,
+            "reached": self._reached,
+            "collided": self._collided,
+            "collisions": self._contacts,
+            "reason": reason,
+            "decisions": self._decisions,
+            "duration_s": prog.sim_time_s - self._t0,
+            "path_length_m": length,
+            "min_clearance_m": None if math.isinf(self._min_clear) else self._min_clear,
+            "reward_goal": self._rewards[0],
+            "reward_obstacle": self._rewards[1],
+            "decisions_goal_agent": self._sources[0],
+            "decisions_obstacle_agent": self._sources[1],
+            "q_change_goal": dq[0],
+            "q_change_obstacle": dq[1],
+        }
         return rec
 
     def trial_finished(self, record: dict[str, Any], prog: Progress) -> None:
@@ -333,7 +386,10 @@ class D3(Design):
         step = max(1, len(self._path) // 400)
         pts = self._path[::step] + self._path[-1:]
         if ph != "eval":
-            if record["index"] % max(1, (self.cfg.goal_episodes if ph == "goal" else self.cfg.obstacle_episodes) // 10) == 0:
+            if (
+                record["index"] % max(1, (self.cfg.goal_episodes if ph == "goal" else self.cfg.obstacle_episodes) // 10)
+                == 0
+            ):
                 self.paths[ph].append([(round(x, 3), round(y, 3)) for x, y in pts])
             return
         tour = record["index"] // len(self.goals)
@@ -351,8 +407,12 @@ class D3(Design):
     # ------------------------------------------------------------------ results
     def _map_dict(self) -> dict[str, Any]:
         f = self.field
-        return {"bounds_m": list(f.bounds_m), "obstacles": [[o.x_m, o.y_m, o.r_m] for o in f.obstacles],
-                "goals": [list(g) for g in f.goals], "start_pose": list(f.start_pose)}
+        return {
+            "bounds_m": list(f.bounds_m),
+            "obstacles": [[o.x_m, o.y_m, o.r_m] for o in f.obstacles],
+            "goals": [list(g) for g in f.goals],
+            "start_pose": list(f.start_pose),
+        }
 
     def summarise(self, prog: Progress, wall_s: float, firmware: str) -> dict[str, Any]:
         cfg = self.cfg
@@ -362,53 +422,96 @@ class D3(Design):
         phases = {}
         for ph in PHASES:
             trs = [r for r in prog.trials if r["phase"] == ph]
-            tail = trs[-max(1, len(trs) // 5):] if trs else []
-            phases[ph] = {"trials": len(trs), "reached": sum(r["reached"] for r in trs),
-                          "collisions": sum(r["collided"] for r in trs),
-                          "reached_rate_last_fifth": float(np.mean([r["reached"] for r in tail])) if tail else None,
-                          "collision_rate_last_fifth": float(np.mean([r["collided"] for r in tail])) if tail else None}
+            tail = trs[-max(1, len(trs) // 5) :] if trs else []
+            phases[ph] = {
+                "trials": len(trs),
+                "reached": sum(r["reached"] for r in trs),
+                "collisions": sum(r["collided"] for r in trs),
+                "reached_rate_last_fifth": float(np.mean([r["reached"] for r in tail])) if tail else None,
+                "collision_rate_last_fifth": float(np.mean([r["collided"] for r in tail])) if tail else None,
+            }
         clear = [r["min_clearance_m"] for r in last if r["min_clearance_m"] is not None]
-        return {"experiment": cfg.name, "design": "D3", "firmware": firmware, "seed": prog.seed,
-                "map": self._map_dict(),
-                "goals": n_goals, "goals_reached": sum(r["reached"] for r in last),
-                "collisions": sum(r["collisions"] for r in last),
-                "path_length_m": float(sum(r["path_length_m"] for r in last)),
-                "min_clearance_m": min(clear) if clear else None,
-                "final_tour": [{"goal": r["goal"], "reached": r["reached"], "reason": r["reason"],
-                                "decisions": r["decisions"], "goal_agent": r["decisions_goal_agent"],
-                                "obstacle_agent": r["decisions_obstacle_agent"]} for r in last],
-                "phases": phases, "trials": len(prog.trials), "sim_time_s": prog.sim_time_s, "ticks": prog.ticks,
-                "updates": prog.updates, "watchdog_ends": prog.watchdog_ends, "wall_time_s": wall_s,
-                "sim_seconds_per_wall_second": prog.sim_time_s / wall_s if wall_s > 0 else None}
+        return {
+            "experiment": cfg.name,
+            "design": "D3",
+            "firmware": firmware,
+            "seed": prog.seed,
+            "map": self._map_dict(),
+            "goals": n_goals,
+            "goals_reached": sum(r["reached"] for r in last),
+            "collisions": sum(r["collisions"] for r in last),
+            "path_length_m": float(sum(r["path_length_m"] for r in last)),
+            "min_clearance_m": min(clear) if clear else None,
+            "final_tour": [
+                {
+                    "goal": r["goal"],
+                    "reached": r["reached"],
+                    "reason": r["reason"],
+                    "decisions": r["decisions"],
+                    "goal_agent": r["decisions_goal_agent"],
+                    "obstacle_agent": r["decisions_obstacle_agent"],
+                }
+                for r in last
+            ],
+            "phases": phases,
+            "trials": len(prog.trials),
+            "sim_time_s": prog.sim_time_s,
+            "ticks": prog.ticks,
+            "updates": prog.updates,
+            "watchdog_ends": prog.watchdog_ends,
+            "wall_time_s": wall_s,
+            "sim_seconds_per_wall_second": prog.sim_time_s / wall_s if wall_s > 0 else None,
+        }
 
     def headline(self, s: dict[str, Any]) -> str:
         mc = s["min_clearance_m"]
         clear = "n/a" if mc is None else f"{mc:.2f} m"
-        return (f"{s['experiment']}: {s['trials']} trials; final tour {s['goals_reached']} of {s['goals']} goals, "
-                f"{s['collisions']} collisions, path {s['path_length_m']:.1f} m, min clearance {clear}; "
-                f"{s['sim_time_s']:.0f} s simulated in {s['wall_time_s']:.1f} s wall "
-                f"({s['sim_seconds_per_wall_second']:.0f}x real time)")
+        return (
+            f"{s['experiment']}: {s['trials']} trials; final tour {s['goals_reached']} of {s['goals']} goals, "
+            f"{s['collisions']} collisions, path {s['path_length_m']:.1f} m, min clearance {clear}; "
+            f"{s['sim_time_s']:.0f} s simulated in {s['wall_time_s']:.1f} s wall "
+            f"({s['sim_seconds_per_wall_second']:.0f}x real time)"
+        )
 
     def figures(self, prog: Progress, summary: dict[str, Any], run_dir: Path) -> None:
         from mflc import plots
 
-        (run_dir / "paths.json").write_text(json.dumps({"map": self._map_dict(), "training": self.paths,
-                                                        "final_tour": self.final_tour}))
+        (run_dir / "paths.json").write_text(
+            json.dumps({"map": self._map_dict(), "training": self.paths, "final_tour": self.final_tour})
+        )
         m = self._map_dict()
-        plots.robot_paths(m, self.paths["goal"], run_dir / "goal_training_paths.png",
-                          f"{self.name}: goal training paths (fig. 4.8)", obstacles=False)
-        plots.robot_paths(m, self.paths["obstacle"], run_dir / "obstacle_training_paths.png",
-                          f"{self.name}: obstacle training paths (fig. 4.10)")
-        plots.robot_tour(m, self.final_tour, run_dir / "evaluation_path.png",
-                         f"{self.name}: evaluation path through the goals, by source agent (fig. 4.12a)")
-        plots.robot_rewards(prog.trials, run_dir / "accumulated_reward.png",
-                            f"{self.name}: accumulated reward per agent (figs. 4.9, 4.11, 4.12b-c)")
+        plots.robot_paths(
+            m,
+            self.paths["goal"],
+            run_dir / "goal_training_paths.png",
+            f"{self.name}: goal training paths (fig. 4.8)",
+            obstacles=False,
+        )
+        plots.robot_paths(
+            m,
+            self.paths["obstacle"],
+            run_dir / "obstacle_training_paths.png",
+            f"{self.name}: obstacle training paths (fig. 4.10)",
+        )
+        plots.robot_tour(
+            m,
+            self.final_tour,
+            run_dir / "evaluation_path.png",
+            f"{self.name}: evaluation path through the goals, by source agent (fig. 4.12a)",
+        )
+        plots.robot_rewards(
+            prog.trials,
+            run_dir / "accumulated_reward.png",
+            f"{self.name}: accumulated reward per agent (figs. 4.9, 4.11, 4.12b-c)",
+        )
         plots.robot_q_change(prog.trials, run_dir / "value_change.png", f"{self.name}: value-function change per agent")
 
     def describe(self) -> str:
         c = self.cfg
-        return (f"D3 compound function, {c.goal_episodes} goal + {c.obstacle_episodes} obstacle episodes, "
-                f"{c.eval_tours} evaluation tours")
+        return (
+            f"D3 compound function, {c.goal_episodes} goal + {c.obstacle_episodes} obstacle episodes, "
+            f"{c.eval_tours} evaluation tours"
+        )
 
     eval_keys = ("goals", "goals_reached", "collisions", "path_length_m", "min_clearance_m", "final_tour")
 

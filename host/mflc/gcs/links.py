@@ -70,8 +70,9 @@ def claim_system_id(first: int = 1, last: int = 250) -> SysidClaim:
             f.close()
             continue
         return SysidClaim(sysid, f)
-    raise ConfigError(f"every MAVLink system id {first}..{last} is taken by a monitor on this machine; "
-                      "give one with --mavlink-sysid")
+    raise ConfigError(
+        f"every MAVLink system id {first}..{last} is taken by a monitor on this machine; give one with --mavlink-sysid"
+    )
 
 
 class MavLink:
@@ -82,8 +83,9 @@ class MavLink:
         self.index = index
         self.tlog = tlog if index == 0 else None  # each message once in the log
         try:
-            self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid,
-                                                   autoreconnect=True)
+            self.conn = mavutil.mavlink_connection(
+                url, source_system=sysid, source_component=compid, autoreconnect=True
+            )
         except Exception as e:  # pymavlink raises bare OSError / ValueError / SerialException
             raise LinkError(f"--mavlink {url!r}: cannot open the connection: {e}") from e
         self.mav = mavlink2.MAVLink(self, srcSystem=sysid, srcComponent=compid)

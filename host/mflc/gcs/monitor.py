@@ -52,8 +52,15 @@ class MavlinkMonitor(Callback):
 
     wants_ticks = True
 
-    def __init__(self, urls: Sequence[str], *, sysid: int | None = None, compid: int | None = None,
-                 key: bytes | None = None, tlog: Path | None = None) -> None:
+    def __init__(
+        self,
+        urls: Sequence[str],
+        *,
+        sysid: int | None = None,
+        compid: int | None = None,
+        key: bytes | None = None,
+        tlog: Path | None = None,
+    ) -> None:
         self.server = MavlinkServer(urls, sysid=sysid, compid=compid, key=key, tlog=tlog)
         self._run, self._asks = self.server.run, self.server.asks
 
@@ -107,8 +114,13 @@ class MavlinkMonitor(Callback):
         fs = flags & 1  # bit 0 is FAILSAFE in every actuator frame (ACT_CART, ACT_DRONE, ACT_ROBOT)
         if fs != run.failsafe:
             run.failsafe = fs
-            self.server.text(*((MAV.MAV_SEVERITY_WARNING, f"failsafe engaged, trial {trainer.prog.trial}") if fs
-                               else (MAV.MAV_SEVERITY_NOTICE, f"failsafe cleared, trial {trainer.prog.trial}")))
+            self.server.text(
+                *(
+                    (MAV.MAV_SEVERITY_WARNING, f"failsafe engaged, trial {trainer.prog.trial}")
+                    if fs
+                    else (MAV.MAV_SEVERITY_NOTICE, f"failsafe cleared, trial {trainer.prog.trial}")
+                )
+            )
 
     def on_trial(self, trainer: Trainer, record: dict[str, Any]) -> None:
         run = self._run
@@ -118,8 +130,12 @@ class MavlinkMonitor(Callback):
         run.recent.append(ok)
         run.successes += ok
         why = record.get("reason")
-        self.server.text(MAV.MAV_SEVERITY_INFO, f"trial {record.get('k')} {'success' if ok else 'failure'}"
-                         + (f" ({why})" if why else "") + f", {record.get('policy')}")
+        self.server.text(
+            MAV.MAV_SEVERITY_INFO,
+            f"trial {record.get('k')} {'success' if ok else 'failure'}"
+            + (f" ({why})" if why else "")
+            + f", {record.get('policy')}",
+        )
 
     def on_boundary(self, trainer: Trainer) -> None:
         self._apply_writes(trainer)
@@ -183,5 +199,6 @@ class MavlinkMonitor(Callback):
                 srv.text(MAV.MAV_SEVERITY_ERROR, f"{p.name} not set: {e}")
                 continue
             trainer.prog.extra.setdefault("gcs_param_changes", []).append(
-                {"trial": trainer.prog.trial, "name": p.name, "value": value})
+                {"trial": trainer.prog.trial, "name": p.name, "value": value}
+            )
             srv.text(MAV.MAV_SEVERITY_NOTICE, f"{p.name}={value:g} from trial {trainer.prog.trial}")

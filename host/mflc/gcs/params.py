@@ -85,21 +85,43 @@ class ParamTable:
         return len(self.params)
 
     @classmethod
-    def build(cls, firmware_values: Mapping[str, float], tunables: Iterable[Tunable],
-              tunable_values: Mapping[str, float]) -> ParamTable:
+    def build(
+        cls, firmware_values: Mapping[str, float], tunables: Iterable[Tunable], tunable_values: Mapping[str, float]
+    ) -> ParamTable:
         """Firmware parameters (schema name -> SI value read from the firmware) first, by schema id, then the
         design's tunable learning parameters."""
         out: list[GcsParam] = []
         for name in sorted(firmware_values, key=lambda n: M.PARAMS[n].id):
             info = M.PARAMS[name]
             q16 = info.type == "q16"
-            out.append(GcsParam(mavlink_name(name), "firmware", name,
-                                REAL32 if q16 else (UINT32 if info.type == "u32" else INT32),
-                                float(firmware_values[name]), info.from_raw(info.min), info.from_raw(info.max),
-                                integer=not q16, writable=not info.idle_only and name not in READ_ONLY_FIRMWARE,
-                                doc=info.doc))
+            out.append(
+                GcsParam(
+                    mavlink_name(name),
+                    "firmware",
+                    name,
+                    REAL32 if q16 else (UINT32 if info.type == "u32" else INT32),
+                    float(firmware_values[name]),
+                    info.from_raw(info.min),
+                    info.from_raw(info.max),
+                    integer=not q16,
+                    writable=not info.idle_only and name not in READ_ONLY_FIRMWARE,
+                    doc=info.doc,
+                )
+            )
         for t in tunables:
-            out.append(GcsParam(t.name, "learning", t.field, INT32 if t.integer else REAL32,
-                                float(tunable_values[t.name]), t.lo, t.hi, integer=t.integer, writable=True, doc=t.doc,
-                                tunable=t))
+            out.append(
+                GcsParam(
+                    t.name,
+                    "learning",
+                    t.field,
+                    INT32 if t.integer else REAL32,
+                    float(tunable_values[t.name]),
+                    t.lo,
+                    t.hi,
+                    integer=t.integer,
+                    writable=True,
+                    doc=t.doc,
+                    tunable=t,
+                )
+            )
         return cls(out)

@@ -32,9 +32,14 @@ MODE_TRAINING, MODE_PAUSED, MODE_FINISHED = 0, 1, 2
 #: wall-clock periods of the streams, s
 PERIODS = {"heartbeat": 1.0, "sys_status": 1.0, "pose": 0.1, "values": 0.5}
 #: message ids whose rate MAV_CMD_SET_MESSAGE_INTERVAL may change, by stream
-_STREAM_OF_MSG = {MAV.MAVLINK_MSG_ID_HEARTBEAT: "heartbeat", MAV.MAVLINK_MSG_ID_SYS_STATUS: "sys_status",
-                  MAV.MAVLINK_MSG_ID_ATTITUDE: "pose", MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "pose",
-                  MAV.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: "values", MAV.MAVLINK_MSG_ID_NAMED_VALUE_INT: "values"}
+_STREAM_OF_MSG = {
+    MAV.MAVLINK_MSG_ID_HEARTBEAT: "heartbeat",
+    MAV.MAVLINK_MSG_ID_SYS_STATUS: "sys_status",
+    MAV.MAVLINK_MSG_ID_ATTITUDE: "pose",
+    MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "pose",
+    MAV.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: "values",
+    MAV.MAVLINK_MSG_ID_NAMED_VALUE_INT: "values",
+}
 #: the longest wait for what ground stations send, s
 POLL_S = 0.05
 #: success rate over this many recent trials
@@ -44,15 +49,17 @@ TEXT_QUEUE = 200
 _FTP_ACK, _FTP_NAK, _FTP_TERMINATE, _FTP_RESET = 128, 129, 1, 2
 _FTP_OPENS = {3, 4, 6, 13}
 _FTP_ERR_FILE_NOT_FOUND, _FTP_ERR_UNKNOWN = 10, 8
-_CAPABILITIES = (MAV.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | MAV.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                 | MAV.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | MAV.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+_CAPABILITIES = (
+    MAV.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | MAV.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | MAV.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | MAV.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+)
 _SIGNING_EPOCH = 1420070400  # 1 January 2015, MAVLink 2 signing timestamps count 10 us from here
 
 
 def _wrap_pi(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
-
-
 
 
 @dataclass
@@ -85,8 +92,15 @@ class MavlinkServer:
     """Serves a run as a MAVLink 2 system on every connection of ``urls`` (the arguments are
     :class:`~mflc.gcs.MavlinkMonitor`'s). Connections are opened here, so a bad URL fails before any training."""
 
-    def __init__(self, urls: Sequence[str], *, sysid: int | None = None, compid: int | None = None,
-                 key: bytes | None = None, tlog: Path | None = None) -> None:
+    def __init__(
+        self,
+        urls: Sequence[str],
+        *,
+        sysid: int | None = None,
+        compid: int | None = None,
+        key: bytes | None = None,
+        tlog: Path | None = None,
+    ) -> None:
         urls = list(urls)
         if not urls:
             raise ConfigError("--mavlink: at least one connection is needed")
@@ -221,10 +235,12 @@ class MavlinkServer:
             view_type = "ONBOARD_CONTROLLER"
         mav_type = getattr(MAV, f"MAV_TYPE_{view_type}", MAV.MAV_TYPE_GENERIC)
         state = self.run.mode
-        base = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV.MAV_MODE_FLAG_SAFETY_ARMED if state == MODE_TRAINING
-                                                        else 0)
-        status = {MODE_TRAINING: MAV.MAV_STATE_CRITICAL if self.run.failsafe else MAV.MAV_STATE_ACTIVE,
-                  MODE_PAUSED: MAV.MAV_STATE_STANDBY, MODE_FINISHED: MAV.MAV_STATE_POWEROFF}[state]
+        base = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV.MAV_MODE_FLAG_SAFETY_ARMED if state == MODE_TRAINING else 0)
+        status = {
+            MODE_TRAINING: MAV.MAV_STATE_CRITICAL if self.run.failsafe else MAV.MAV_STATE_ACTIVE,
+            MODE_PAUSED: MAV.MAV_STATE_STANDBY,
+            MODE_FINISHED: MAV.MAV_STATE_POWEROFF,
+        }[state]
         self._each("heartbeat_send", mav_type, MAV.MAV_AUTOPILOT_GENERIC, base, state, status, 3)
 
     def _send_sys_status(self) -> None:
@@ -238,9 +254,22 @@ class MavlinkServer:
         u16 = lambda v: max(0, min(int(v), 0xFFFF))  # noqa: E731
         fence = MAV.MAV_SYS_STATUS_GEOFENCE if self.run.guard_mask else 0  # the firmware's constraint guard
         healthy = 0 if self.run.guard else MAV.MAV_SYS_STATUS_GEOFENCE
-        self._each("sys_status_send", fence, fence, healthy, 0, 0xFFFF, -1, -1, u16(10000 * lost / frames),
-                   u16(s.rx_errors + s.bad_frames_fw), u16(s.retransmits + s.sensor_resends), u16(lost),
-                   u16(tel.overruns if tel else 0), u16(tel.failsafes if tel else 0))
+        self._each(
+            "sys_status_send",
+            fence,
+            fence,
+            healthy,
+            0,
+            0xFFFF,
+            -1,
+            -1,
+            u16(10000 * lost / frames),
+            u16(s.rx_errors + s.bad_frames_fw),
+            u16(s.retransmits + s.sensor_resends),
+            u16(lost),
+            u16(tel.overruns if tel else 0),
+            u16(tel.failsafes if tel else 0),
+        )
 
     def _send_pose(self) -> None:
         t, view = self.run.tick, self.run.view
@@ -250,8 +279,12 @@ class MavlinkServer:
         ms = self._ms()
         if view.attitude:
             a = {k: float(obs[i]) for k, i in view.attitude}
-            self._each("attitude_send", ms, *(_wrap_pi(a.get(k, 0.0)) for k in ("roll", "pitch", "yaw")),
-                       *(a.get(k, 0.0) for k in ("rollspeed", "pitchspeed", "yawspeed")))
+            self._each(
+                "attitude_send",
+                ms,
+                *(_wrap_pi(a.get(k, 0.0)) for k in ("roll", "pitch", "yaw")),
+                *(a.get(k, 0.0) for k in ("rollspeed", "pitchspeed", "yawspeed")),
+            )
         if view.position:
             p = {k: float(obs[i]) for k, i in view.position}
             self._each("local_position_ned_send", ms, *(p.get(k, 0.0) for k in ("x", "y", "z", "vx", "vy", "vz")))
@@ -268,15 +301,23 @@ class MavlinkServer:
         if last is not None and now > last[0]:
             rate = (prog.updates - last[1]) / (now - last[0])
         self._rate_mark = (now, prog.updates)
-        floats = {"succ_rate": self.run.successes / len(self.run.recent) if self.run.recent else 0.0,
-                  "epsilon": plan.epsilon if plan is not None else 0.0,
-                  "reward": tr.design.last_reward, "q_upd_s": rate, "sim_time": prog.sim_time_s}
+        floats = {
+            "succ_rate": self.run.successes / len(self.run.recent) if self.run.recent else 0.0,
+            "epsilon": plan.epsilon if plan is not None else 0.0,
+            "reward": tr.design.last_reward,
+            "q_upd_s": rate,
+            "sim_time": prog.sim_time_s,
+        }
         try:
             floats.update(tr.design.ground_values(prog))
         except Exception:  # a design's figure that cannot be computed right now is left out
             pass
-        ints = {"trial": prog.trial, "tbl_ver": max(0, prog.table_version - 1), "q_updates": prog.updates,
-                "policy": int(POLICIES[plan.policy]) if plan is not None else 0}
+        ints = {
+            "trial": prog.trial,
+            "tbl_ver": max(0, prog.table_version - 1),
+            "q_updates": prog.updates,
+            "policy": int(POLICIES[plan.policy]) if plan is not None else 0,
+        }
         return floats, ints
 
     def _send_values(self) -> None:
@@ -285,7 +326,7 @@ class MavlinkServer:
         for name, v in floats.items():
             self._each("named_value_float_send", ms, name[:10].encode(), float(v))
         for name, v in ints.items():
-            self._each("named_value_int_send", ms, name[:10].encode(), max(-2**31, min(int(v), 2**31 - 1)))
+            self._each("named_value_int_send", ms, name[:10].encode(), max(-(2**31), min(int(v), 2**31 - 1)))
 
     def _send_texts(self, max_n: int = 50) -> None:
         for _ in range(max_n):
@@ -298,7 +339,7 @@ class MavlinkServer:
                 self._each("statustext_send", severity, data, 0, 0)
                 continue
             self._text_id = self._text_id % 0xFFFF + 1  # a long text in 50-byte chunks
-            chunks = [data[i:i + 50] for i in range(0, len(data), 50)]
+            chunks = [data[i : i + 50] for i in range(0, len(data), 50)]
             for seq, chunk in enumerate(chunks):
                 self._each("statustext_send", severity, chunk, self._text_id, seq)
 
@@ -380,8 +421,11 @@ class MavlinkServer:
             self.asks.stop()
             self.asks.pause.clear()
             result = MAV.MAV_RESULT_ACCEPTED
-        elif cmd == MAV.MAV_CMD_REQUEST_MESSAGE and int(p[0]) == MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION or \
-                cmd == MAV.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+        elif (
+            cmd == MAV.MAV_CMD_REQUEST_MESSAGE
+            and int(p[0]) == MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+            or cmd == MAV.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
+        ):
             self._autopilot_version(ln)
             result = MAV.MAV_RESULT_ACCEPTED
         elif cmd == MAV.MAV_CMD_REQUEST_MESSAGE and int(p[0]) in _STREAM_OF_MSG:
@@ -410,8 +454,9 @@ class MavlinkServer:
         else:
             op, data = _FTP_NAK, bytes([_FTP_ERR_FILE_NOT_FOUND if opcode in _FTP_OPENS else _FTP_ERR_UNKNOWN])
         hdr = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, op, len(data), opcode, 0, 0, 0)
-        ln.mav.file_transfer_protocol_send(0, m.get_srcSystem(), m.get_srcComponent(),
-                                           list(hdr + data) + [0] * (251 - len(hdr) - len(data)))
+        ln.mav.file_transfer_protocol_send(
+            0, m.get_srcSystem(), m.get_srcComponent(), list(hdr + data) + [0] * (251 - len(hdr) - len(data))
+        )
 
     def _send_queued_params(self, max_n: int = 40) -> None:
         for _ in range(max_n):

@@ -312,8 +312,12 @@ def swing_pd(cfg: D1Config, x_target: float, x: float, xdot: float) -> float:
 
 def stabiliser(cfg: D1Config, x_ref: float, x: float, xdot: float, theta: float, omega: float) -> float:
     """d1_stabiliser: V = k_th theta + k_w omega + k_x (x - x_ref) + k_v xdot, saturated (inverted section)."""
-    v = (cfg.stab_k_theta_v_per_rad * theta + cfg.stab_k_omega_v_s_per_rad * omega
-         + cfg.stab_k_x_v_per_m * (x - x_ref) + cfg.stab_k_xdot_v_s_per_m * xdot)
+    v = (
+        cfg.stab_k_theta_v_per_rad * theta
+        + cfg.stab_k_omega_v_s_per_rad * omega
+        + cfg.stab_k_x_v_per_m * (x - x_ref)
+        + cfg.stab_k_xdot_v_s_per_m * xdot
+    )
     return _sat(v, cfg.v_limit_v)
 
 
@@ -323,7 +327,7 @@ def swing_amplitude(cfg: D1Config, theta: float, omega: float) -> float:
     phi = swing_angle(theta); w0 = pendulum_w0_rad_s = sqrt(m g L / (I + m L^2)) (5.97 rad/s for Table 2.3).
     Returns pi when the energy is enough to go over the top.
     """
-    c = math.cos(swing_angle(theta)) - omega * omega / (2.0 * cfg.pendulum_w0_rad_s ** 2)
+    c = math.cos(swing_angle(theta)) - omega * omega / (2.0 * cfg.pendulum_w0_rad_s**2)
     return math.pi if c <= -1.0 else math.acos(c)
 
 
@@ -337,15 +341,23 @@ def init_control(cfg: D1Config, x0: float, x: float, xdot: float, theta: float, 
     brings the cart back to x0.
     """
     x_goal = x0 if swing_amplitude(cfg, theta, omega) <= cfg.init_park_swing_rad else cfg.init_release_x_m
-    v = (cfg.init_kp_v_per_m * (x_goal - x) - cfg.init_kd_v_s_per_m * xdot
-         + cfg.init_attenuation_v_s_per_rad * omega * math.cos(theta) + cfg.init_attenuation_v * math.sin(theta))
+    v = (
+        cfg.init_kp_v_per_m * (x_goal - x)
+        - cfg.init_kd_v_s_per_m * xdot
+        + cfg.init_attenuation_v_s_per_rad * omega * math.cos(theta)
+        + cfg.init_attenuation_v * math.sin(theta)
+    )
     return _sat(v, cfg.v_limit_v)
 
 
 def init_done(cfg: D1Config, x0: float, x: float, xdot: float, theta: float, omega: float) -> bool:
     """Initialisation complete: cart at x0 and at rest, pendulum hanging still (thresholds from the file)."""
-    return (abs(x - x0) < cfg.init_done_x_m and abs(xdot) < cfg.init_done_xdot_m_s
-            and swing_angle(theta) < cfg.init_done_swing_rad and abs(omega) < cfg.init_done_omega_rad_s)
+    return (
+        abs(x - x0) < cfg.init_done_x_m
+        and abs(xdot) < cfg.init_done_xdot_m_s
+        and swing_angle(theta) < cfg.init_done_swing_rad
+        and abs(omega) < cfg.init_done_omega_rad_s
+    )
 
 
 def in_capture_region(cfg: D1Config, theta: float, omega: float) -> bool:
@@ -438,8 +450,9 @@ class D1Runner:
         obs, _ = self.plant.reset(options={"state": list(self.cfg.initial_state)})
         self.obs = (float(obs[0]), float(obs[1]), float(obs[2]), float(obs[3]))
 
-    def run_trial(self, policy: str, learn: bool, time_limit_s: float, renewal_limit: int,
-                  hold_s: float) -> TrialResult:
+    def run_trial(
+        self, policy: str, learn: bool, time_limit_s: float, renewal_limit: int, hold_s: float
+    ) -> TrialResult:
         """Swing section from the current state until capture+hold, constraint, range, renewal or time limit."""
         cfg = self.cfg
         lr = self.learner
@@ -488,8 +501,11 @@ class D1Runner:
                 if reason == "constraint":
                     violations += 1
                 if learn:
-                    rew = d1_reward(cfg, iv, prev_swing) if (success or iv.constraint) else \
-                        cfg.reward_over_speed * cfg.reward_r
+                    rew = (
+                        d1_reward(cfg, iv, prev_swing)
+                        if (success or iv.constraint)
+                        else cfg.reward_over_speed * cfg.reward_r
+                    )
                     lr.update(s, a, rew, None)
                 break
             if is_over_speed(cfg, th, w):
@@ -632,8 +648,9 @@ class RunSummary:
 
     def _of(self, policy: str | None) -> list[TrialResult]:
         """The trials of one phase, named by its policy (a rehearsal belongs to the learning phase), or all."""
-        return [r for r in self.trials
-                if policy is None or (self.learning_policy if r.rehearsal else r.policy) == policy]
+        return [
+            r for r in self.trials if policy is None or (self.learning_policy if r.rehearsal else r.policy) == policy
+        ]
 
     def rate(self, policy: str | None = None, first: int | None = None, last: int | None = None) -> float:
         """Success rate over the trials of one policy (or all), optionally only the first/last N of them."""
@@ -656,9 +673,15 @@ class RunSummary:
         return len(self._of(policy))
 
 
-def run_experiment(cfg: D1Config, plant: Plant, *, rng: np.random.Generator | None = None,
-                   q0: np.ndarray | None = None, max_trials: int | None = None,
-                   progress: Any = None) -> RunSummary:
+def run_experiment(
+    cfg: D1Config,
+    plant: Plant,
+    *,
+    rng: np.random.Generator | None = None,
+    q0: np.ndarray | None = None,
+    max_trials: int | None = None,
+    progress: Any = None,
+) -> RunSummary:
     """Run a D1 experiment: "episodes" mode (subject 1) or "continuous" mode (subjects 2, 3)."""
     rng = rng if rng is not None else np.random.default_rng(cfg.seed)
     q = q0.copy() if q0 is not None else initial_knowledge(cfg, rng)
@@ -691,8 +714,9 @@ def run_experiment(cfg: D1Config, plant: Plant, *, rng: np.random.Generator | No
             policy = cfg.eval_policy if learning_done else trial_policy(cfg, k, runner.t)
             remaining = cfg.total_time_s - runner.t
             learn = cfg.eval_learning or not learning_done
-            res = runner.run_trial(policy, learn, min(cfg.episode_time_limit_s, remaining),
-                                   cfg.downward_renewal_limit, cfg.success_hold_s)
+            res = runner.run_trial(
+                policy, learn, min(cfg.episode_time_limit_s, remaining), cfg.downward_renewal_limit, cfg.success_hold_s
+            )
             res.rehearsal = not learning_done and policy != cfg.learning_policy
             done, hits = runner.initialise(x0)
             res.init_violations = hits
@@ -704,5 +728,15 @@ def run_experiment(cfg: D1Config, plant: Plant, *, rng: np.random.Generator | No
             if progress is not None:
                 progress(k, res)
             k += 1
-    return RunSummary(cfg.name, trials, q, learner.q, runner.t, runner.steps, time.perf_counter() - wall0,
-                      init_fail, init_viol, cfg.learning_policy)
+    return RunSummary(
+        cfg.name,
+        trials,
+        q,
+        learner.q,
+        runner.t,
+        runner.steps,
+        time.perf_counter() - wall0,
+        init_fail,
+        init_viol,
+        cfg.learning_policy,
+    )

@@ -66,7 +66,9 @@ def firmware_params(cfg: D1Config) -> dict[str, float]:
     if not math.isclose(cfg.dt_s, FIRMWARE_DT_S):
         raise ConfigError(f"{cfg.name}: control.dt_s = {cfg.dt_s}: the firmware ticks at {FIRMWARE_DT_S} s")
     if cfg.roulette_power != 1:
-        raise ConfigError(f"{cfg.name}: decision.roulette_power = {cfg.roulette_power}: the firmware's roulette is linear")
+        raise ConfigError(
+            f"{cfg.name}: decision.roulette_power = {cfg.roulette_power}: the firmware's roulette is linear"
+        )
     if len(cfg.tip_boxes) > 2:
         raise ConfigError(f"{cfg.name}: constraints.tip_boxes: the firmware holds at most 2 boxes")
     p: dict[str, float] = {}
@@ -85,21 +87,30 @@ def firmware_params(cfg: D1Config) -> dict[str, float]:
     p["d1_init_kd"] = cfg.init_kd_v_s_per_m
     p["d1_init_att_w"] = cfg.init_attenuation_v_s_per_rad
     p["d1_init_att"] = cfg.init_attenuation_v
-    p["d1_capture"] = pack_pair(_units("capture_angle_rad", cfg.capture_angle_rad, 1e-3),
-                                _units("capture_omega_rad_s", cfg.capture_omega_rad_s, 1e-3))
-    p["d1_angles"] = pack_pair(_units("over_speed_angle_rad", cfg.over_speed_angle_rad, 1e-3),
-                               _units("fall_angle_rad", cfg.fall_angle_rad, 1e-3))
+    p["d1_capture"] = pack_pair(
+        _units("capture_angle_rad", cfg.capture_angle_rad, 1e-3),
+        _units("capture_omega_rad_s", cfg.capture_omega_rad_s, 1e-3),
+    )
+    p["d1_angles"] = pack_pair(
+        _units("over_speed_angle_rad", cfg.over_speed_angle_rad, 1e-3),
+        _units("fall_angle_rad", cfg.fall_angle_rad, 1e-3),
+    )
     park = getattr(cfg, "init_park_swing_rad", None)  # absent in older references: never park
     w0 = getattr(cfg, "pendulum_w0_rad_s", 5.97)
-    p["d1_park"] = pack_pair(3142 if park is None or park >= math.pi else _units("init.park_swing_rad", park, 1e-3),
-                             _units("init.pendulum_w0_rad_s", w0, 1e-3))
+    p["d1_park"] = pack_pair(
+        3142 if park is None or park >= math.pi else _units("init.park_swing_rad", park, 1e-3),
+        _units("init.pendulum_w0_rad_s", w0, 1e-3),
+    )
     p["d1_transport_speed"] = cfg.init_transport_speed_m_s
     p["d1_release_x"] = cfg.init_release_x_m
     p["d1_x0"] = cfg.initial_state[0]
-    p["d1_done_cart"] = pack_pair(_units("init.done_x_m", cfg.init_done_x_m, 1e-3),
-                                  _units("init.done_xdot_m_s", cfg.init_done_xdot_m_s, 1e-3))
-    p["d1_done_pole"] = pack_pair(_units("init.done_swing_rad", cfg.init_done_swing_rad, 1e-3),
-                                  _units("init.done_omega_rad_s", cfg.init_done_omega_rad_s, 1e-3))
+    p["d1_done_cart"] = pack_pair(
+        _units("init.done_x_m", cfg.init_done_x_m, 1e-3), _units("init.done_xdot_m_s", cfg.init_done_xdot_m_s, 1e-3)
+    )
+    p["d1_done_pole"] = pack_pair(
+        _units("init.done_swing_rad", cfg.init_done_swing_rad, 1e-3),
+        _units("init.done_omega_rad_s", cfg.init_done_omega_rad_s, 1e-3),
+    )
     lo = _ticks("decision.min_interval_s", cfg.renewal_min_interval_s)
     hi = _ticks("decision.max_interval_s", cfg.renewal_max_interval_s)
     p["d1_renew_ticks"] = lo | (hi << 16)
@@ -108,15 +119,19 @@ def firmware_params(cfg: D1Config) -> dict[str, float]:
     p["d1_renewal_limit"] = 0 if cfg.mode == "episodes" else cfg.downward_renewal_limit
     p["d1_init_ticks"] = int(round(cfg.init_time_limit_s / cfg.dt_s))  # as D1Runner.initialise
     mm = lambda name, v: _units(name, v, 1e-3)  # noqa: E731
-    p["d1_learn_range"] = pack_pair(mm("learning_range_m", cfg.learning_range_m[0]),
-                                    mm("learning_range_m", cfg.learning_range_m[1]))
+    p["d1_learn_range"] = pack_pair(
+        mm("learning_range_m", cfg.learning_range_m[0]), mm("learning_range_m", cfg.learning_range_m[1])
+    )
     if cfg.cart_interval_m is not None:
-        p["d1_cart_range"] = pack_pair(mm("cart_interval_m", cfg.cart_interval_m[0]),
-                                       mm("cart_interval_m", cfg.cart_interval_m[1]))
+        p["d1_cart_range"] = pack_pair(
+            mm("cart_interval_m", cfg.cart_interval_m[0]), mm("cart_interval_m", cfg.cart_interval_m[1])
+        )
     else:
         p["d1_cart_range"] = 0
     guard = target_interval(cfg)
-    p["d1_target_range"] = 0 if guard is None else pack_pair(mm("target interval", guard[0]), mm("target interval", guard[1]))
+    p["d1_target_range"] = (
+        0 if guard is None else pack_pair(mm("target interval", guard[0]), mm("target interval", guard[1]))
+    )
     for i in range(2):
         if i < len(cfg.tip_boxes):
             x0, x1, y0, y1 = cfg.tip_boxes[i]

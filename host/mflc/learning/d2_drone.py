@@ -136,25 +136,38 @@ def check_geometry(cfg: D2DroneConfig, where: str, body_radius_m: float) -> None
     points = [("arena.start", cfg.start)] + [(f"arena.targets[{i}]", t) for i, t in enumerate(cfg.targets)]
     for what, (x, y) in points:
         if not (lim_x[0] <= x <= lim_x[1] and lim_y[0] <= y <= lim_y[1]):
-            raise ConfigError(f"{where}: {what}: ({x:g}, {y:g}) m is outside the state range x {list(lim_x)}, "
-                              f"y {list(lim_y)} m (recognition axes and arena.bounds_m)")
+            raise ConfigError(
+                f"{where}: {what}: ({x:g}, {y:g}) m is outside the state range x {list(lim_x)}, "
+                f"y {list(lim_y)} m (recognition axes and arena.bounds_m)"
+            )
         for j, (ox, oy, d) in enumerate(cfg.obstacles):
             gap = math.hypot(x - ox, y - oy) - d / 2.0 - body_radius_m
             if gap <= 0.0:
-                raise ConfigError(f"{where}: arena.obstacles[{j}]: the cylinder at ({ox:g}, {oy:g}) m, {d:g} m across, "
-                                  f"overlaps {what} ({x:g}, {y:g}) m with the vehicle's body radius "
-                                  f"{body_radius_m:g} m")
+                raise ConfigError(
+                    f"{where}: arena.obstacles[{j}]: the cylinder at ({ox:g}, {oy:g}) m, {d:g} m across, "
+                    f"overlaps {what} ({x:g}, {y:g}) m with the vehicle's body radius "
+                    f"{body_radius_m:g} m"
+                )
     for j, (_, _, d) in enumerate(cfg.obstacles):
         if d <= 0:
             raise ConfigError(f"{where}: arena.obstacles[{j}]: diameter must be > 0, got {d:g}")
     if math.hypot(cfg.start[0] - cfg.targets[0][0], cfg.start[1] - cfg.targets[0][1]) < 0 or any(
-            math.hypot(cfg.start[0] - tx, cfg.start[1] - ty) <= cfg.capture_m for tx, ty in cfg.targets):
+        math.hypot(cfg.start[0] - tx, cfg.start[1] - ty) <= cfg.capture_m for tx, ty in cfg.targets
+    ):
         raise ConfigError(f"{where}: arena.targets: a target lies within control.capture_m of the start")
 
 
 # ---------------------------------------------------------------------------------------------- the float reference
-def run_reference(cfg: D2DroneConfig, plant: Any, target: int, seed: int, *, first_trial: int = 0,
-                  episodes: int | None = None, on_episode: Any = None) -> tuple[np.ndarray, list[dict[str, Any]]]:
+def run_reference(
+    cfg: D2DroneConfig,
+    plant: Any,
+    target: int,
+    seed: int,
+    *,
+    first_trial: int = 0,
+    episodes: int | None = None,
+    on_episode: Any = None,
+) -> tuple[np.ndarray, list[dict[str, Any]]]:
     """The same rules on dense float tables without the firmware: one target's learning episodes then its greedy
     episodes, on the exact plant (``plant``: the rig factory's ``plant(spec)``, a Quadrotor), the firmware's
     recognition (mm-resolution measurements, nearest grid point), decision timing (the first tick and every
@@ -232,10 +245,16 @@ def run_reference(cfg: D2DroneConfig, plant: Any, target: int, seed: int, *, fir
             for t in range(3):
                 q_update(cfg, q[t], prev[0], prev[1][t], cfg.reward_fail if event else cfg.reward_timeout, None)
         final = math.hypot(tx - plant.x, ty - plant.y)
-        rec = {"episode": j, "learning": learning, "reached": captured_at is not None and event is None,
-               "held": captured_at is not None and event is None and final <= cfg.hold_tolerance_m,
-               "collision": event == "collision", "out_of_range": event == "range",
-               "time_s": None if captured_at is None else captured_at * 0.01, "final_error_m": final}
+        rec = {
+            "episode": j,
+            "learning": learning,
+            "reached": captured_at is not None and event is None,
+            "held": captured_at is not None and event is None and final <= cfg.hold_tolerance_m,
+            "collision": event == "collision",
+            "out_of_range": event == "range",
+            "time_s": None if captured_at is None else captured_at * 0.01,
+            "final_error_m": final,
+        }
         records.append(rec)
         if on_episode is not None:
             on_episode(rec)

@@ -34,8 +34,20 @@ import numpy as np
 from mflc.learning.recognition import Axis
 from mflc.learning.rules import target_angle_update
 
-__all__ = ["ACCEL", "DECEL", "HOLD", "IDLE", "D2LeanConfig", "LeanController", "Outcome", "accel_update",
-           "decel_update", "lean_update", "outcome", "rewards"]
+__all__ = [
+    "ACCEL",
+    "DECEL",
+    "HOLD",
+    "IDLE",
+    "D2LeanConfig",
+    "LeanController",
+    "Outcome",
+    "accel_update",
+    "decel_update",
+    "lean_update",
+    "outcome",
+    "rewards",
+]
 
 IDLE, ACCEL, DECEL, HOLD = 0, 1, 2, 3
 
@@ -191,8 +203,9 @@ def rewards(cfg: D2LeanConfig, out: Outcome) -> tuple[float, float]:
     return cfg.reward_accel * rapid * exact, cfg.reward_decel * rapid * exact
 
 
-def accel_update(cfg: D2LeanConfig, q_acc: np.ndarray, q_dec: np.ndarray, sel_acc: tuple[int, int],
-                 theta2_index: int, r_acc: float) -> float:
+def accel_update(
+    cfg: D2LeanConfig, q_acc: np.ndarray, q_dec: np.ndarray, sel_acc: tuple[int, int], theta2_index: int, r_acc: float
+) -> float:
     """Eq. 3.1-3.2 on the acceleration knowledge: Q_acc(theta_T1, V_out1) <- (1 - alpha) Q_acc + alpha [r + gamma
     max_V' Q_dec(theta_T2, V')], theta_T2 the continuing target angle (no bootstrap when ``cfg.bootstrap`` is
     off). In place; returns the new entry."""
@@ -221,13 +234,22 @@ def credited(cfg: D2LeanConfig, explored: tuple[bool, bool]) -> tuple[bool, bool
     return True, True
 
 
-def lean_update(cfg: D2LeanConfig, q_acc: np.ndarray, q_dec: np.ndarray, sel_acc: tuple[int, int],
-                sel_dec: tuple[int, int], out: Outcome) -> tuple[bool, bool]:
+def lean_update(
+    cfg: D2LeanConfig,
+    q_acc: np.ndarray,
+    q_dec: np.ndarray,
+    sel_acc: tuple[int, int],
+    sel_dec: tuple[int, int],
+    out: Outcome,
+) -> tuple[bool, bool]:
     """Both knowledges after an operation, in the order the firmware's records arrive (acceleration first,
     bootstrapping from the deceleration knowledge before its own update); ``sel_*`` are (i_theta, i_vout).
     A selection explored when it is not the greedy one of its (quantised) table. Returns what was updated."""
     nv = q_acc.shape[1]
-    explored = (sel_acc[0] * nv + sel_acc[1] != greedy_index(q_acc), sel_dec[0] * nv + sel_dec[1] != greedy_index(q_dec))
+    explored = (
+        sel_acc[0] * nv + sel_acc[1] != greedy_index(q_acc),
+        sel_dec[0] * nv + sel_dec[1] != greedy_index(q_dec),
+    )
     upd = credited(cfg, explored)
     r_acc, r_dec = rewards(cfg, out)
     if upd[0]:
@@ -261,8 +283,14 @@ def select(cfg: D2LeanConfig, q: np.ndarray, policy: str, rng: Any) -> int:
     return P.roulette(rng, row, max(1, int(round(cfg.roulette_floor * 4096))))
 
 
-def run_operation(cfg: D2LeanConfig, plant: Any, x_target: float, sel: tuple[int, int, int, int],
-                  sensors: Any = None, sensor_seed: Any = None) -> tuple[Outcome, list[tuple[float, float, float, float]]]:
+def run_operation(
+    cfg: D2LeanConfig,
+    plant: Any,
+    x_target: float,
+    sel: tuple[int, int, int, int],
+    sensors: Any = None,
+    sensor_seed: Any = None,
+) -> tuple[Outcome, list[tuple[float, float, float, float]]]:
     """One operation of ``operation_time_s`` on ``plant`` (reset to the initial state) with the selection
     (i_theta1, i_vout1, i_theta2, i_vout2); the controller sees the plant through ``sensors`` (a sensor model
     with ``reset(seed=)`` and ``apply(obs)``, reseeded with ``sensor_seed``; None: exact) and the link's
@@ -294,9 +322,16 @@ def run_operation(cfg: D2LeanConfig, plant: Any, x_target: float, sel: tuple[int
     return out, trace
 
 
-def run_reference(cfg: D2LeanConfig, plant: Any, *, seed: int | None = None, targets: Sequence[int] | None = None,
-                  trials_per_target: int | None = None, sensors: Any = None,
-                  sensor_seed: Any = None) -> list[dict[str, Any]]:
+def run_reference(
+    cfg: D2LeanConfig,
+    plant: Any,
+    *,
+    seed: int | None = None,
+    targets: Sequence[int] | None = None,
+    trials_per_target: int | None = None,
+    sensors: Any = None,
+    sensor_seed: Any = None,
+) -> list[dict[str, Any]]:
     """The schedule of an experiment in float on the host: per target fresh knowledge, ``trials_per_target``
     learning trials with the firmware's draws (PCG32 seeded with ``trial_seed(seed, k)``, table 0 drawn first),
     then one greedy trial. ``sensors``: the rig's sensor model (reseeded per trial with ``sensor_seed(reset
@@ -309,7 +344,7 @@ def run_reference(cfg: D2LeanConfig, plant: Any, *, seed: int | None = None, tar
     per = n_learn + cfg.eval_trials
     nv = cfg.vout.n
     out = []
-    for t in (range(len(cfg.targets_m)) if targets is None else targets):
+    for t in range(len(cfg.targets_m)) if targets is None else targets:
         x_t = cfg.targets_m[t]
         q_acc = np.zeros((cfg.theta.n, nv))
         q_dec = np.zeros((cfg.theta.n, nv))
@@ -319,15 +354,40 @@ def run_reference(cfg: D2LeanConfig, plant: Any, *, seed: int | None = None, tar
             a = select(cfg, q_acc, cfg.policy, rng)
             d = select(cfg, q_dec, cfg.policy, rng)
             k = t * per + j
-            res, _ = run_operation(cfg, plant, x_t, (a // nv, a % nv, d // nv, d % nv), sensors,
-                                   None if sensor_seed is None else sensor_seed(seed + k))
+            res, _ = run_operation(
+                cfg,
+                plant,
+                x_t,
+                (a // nv, a % nv, d // nv, d % nv),
+                sensors,
+                None if sensor_seed is None else sensor_seed(seed + k),
+            )
             lean_update(cfg, q_acc, q_dec, (a // nv, a % nv), (d // nv, d % nv), res)
             finals.append((res.final_x_m, res.success))
         a, d = select(cfg, q_acc, "greedy", None), select(cfg, q_dec, "greedy", None)
         k = t * per + n_learn
-        res, trace = run_operation(cfg, plant, x_t, (a // nv, a % nv, d // nv, d % nv), sensors,
-                                   None if sensor_seed is None else sensor_seed(seed + k))
-        out.append({"x_T": x_t, "selection": (cfg.theta.value(a // nv), cfg.vout.value(a % nv),
-                                              cfg.theta.value(d // nv), cfg.vout.value(d % nv)),
-                    "outcome": res, "finals": finals, "trace": trace, "q_acc": q_acc, "q_dec": q_dec})
+        res, trace = run_operation(
+            cfg,
+            plant,
+            x_t,
+            (a // nv, a % nv, d // nv, d % nv),
+            sensors,
+            None if sensor_seed is None else sensor_seed(seed + k),
+        )
+        out.append(
+            {
+                "x_T": x_t,
+                "selection": (
+                    cfg.theta.value(a // nv),
+                    cfg.vout.value(a % nv),
+                    cfg.theta.value(d // nv),
+                    cfg.vout.value(d % nv),
+                ),
+                "outcome": res,
+                "finals": finals,
+                "trace": trace,
+                "q_acc": q_acc,
+                "q_dec": q_dec,
+            }
+        )
     return out

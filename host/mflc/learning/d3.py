@@ -34,8 +34,17 @@ from mflc.learning import policy as P
 from mflc.learning.recognition import Axis, q16_raw
 from mflc.learning.rules import learning_agent_update, quantise
 
-__all__ = ["D3Config", "GOAL", "OBSTACLE", "decide", "goal_reward", "obstacle_reward", "recognise", "state_of",
-           "Reference"]
+__all__ = [
+    "D3Config",
+    "GOAL",
+    "OBSTACLE",
+    "decide",
+    "goal_reward",
+    "obstacle_reward",
+    "recognise",
+    "state_of",
+    "Reference",
+]
 
 GOAL, OBSTACLE = 0, 1
 FRAC_BITS = 12
@@ -102,7 +111,7 @@ class D3Config:
 
     def n_states(self, agent: int) -> int:
         ax = self.goal if agent == GOAL else self.obst
-        return ax.n ** self.state_dims
+        return ax.n**self.state_dims
 
     def action(self, a: int) -> tuple[float, float]:
         """(rotation rad, travel m) of action a (rotation major, as the firmware)."""
@@ -121,19 +130,28 @@ def state_of(axis: Axis, dims: int, dist_m: float, bearing_rad: float) -> int:
     return axis.index(dist_m * math.cos(bearing_rad)) * axis.n + axis.index(dist_m * math.sin(bearing_rad))
 
 
-def recognise(cfg: D3Config, goal_dist_m: float, goal_bearing_rad: float, obst_dist_m: float,
-              obst_bearing_rad: float) -> tuple[int, int]:
+def recognise(
+    cfg: D3Config, goal_dist_m: float, goal_bearing_rad: float, obst_dist_m: float, obst_bearing_rad: float
+) -> tuple[int, int]:
     """(goal state, obstacle state) of one HIL_ROBOT frame's SI values (the obstacle's clearance plus
     ``recognition.obstacle_offset_m``, the firmware's d3_o_offset)."""
-    return (state_of(cfg.goal, cfg.state_dims, goal_dist_m, goal_bearing_rad),
-            state_of(cfg.obst, cfg.state_dims, obst_dist_m + cfg.obstacle_offset_m, obst_bearing_rad))
+    return (
+        state_of(cfg.goal, cfg.state_dims, goal_dist_m, goal_bearing_rad),
+        state_of(cfg.obst, cfg.state_dims, obst_dist_m + cfg.obstacle_offset_m, obst_bearing_rad),
+    )
 
 
 # ---------------------------------------------------------------------- decision (eq. 4.7-4.9)
 
 
-def decide(rows: Sequence[Sequence[int]], agents: int, policy: str, epsilon: float, rng: P.Pcg32 | None,
-           roulette_floor: int = 1) -> tuple[int, int]:
+def decide(
+    rows: Sequence[Sequence[int]],
+    agents: int,
+    policy: str,
+    epsilon: float,
+    rng: P.Pcg32 | None,
+    roulette_floor: int = 1,
+) -> tuple[int, int]:
     """(action, source agent K) as the firmware decides on int16 rows (row n: table n's row at its agent's
     state): Q_All = min over the agents of mask ``agents`` (ties to the lower table), the policy on Q_All."""
     ids = [n for n in range(len(rows)) if agents & (1 << n)]
@@ -187,17 +205,38 @@ def obstacle_reward(cfg: D3Config, clearance_m: float, collided: bool, prev_clea
     return float(np.clip(2.0 * (clearance_m - c0) / (c1 - c0) - 1.0, -1.0, 1.0))
 
 
-def agent_reward(cfg: D3Config, agent: int, *, d_prev_m: float, d_now_m: float, reached: bool,
-                 clearance_m: float, collided: bool, prev_clearance_m: float | None = None) -> float:
+def agent_reward(
+    cfg: D3Config,
+    agent: int,
+    *,
+    d_prev_m: float,
+    d_now_m: float,
+    reached: bool,
+    clearance_m: float,
+    collided: bool,
+    prev_clearance_m: float | None = None,
+) -> float:
     """The reward of the source agent of an executed action."""
     if agent == GOAL:
         return goal_reward(cfg, d_prev_m, d_now_m, reached)
     return obstacle_reward(cfg, clearance_m, collided, prev_clearance_m)
 
 
-def record_update(cfg: D3Config, *, agent: int, goal_dist_prev_m: float, goal_dist_m: float, obst_dist_m: float,
-                  raw_collision: bool, success: bool, terminal: bool, ended_by: str | None, phase: str,
-                  next_state: int, obst_dist_prev_m: float | None = None) -> tuple[float, int | None] | None:
+def record_update(
+    cfg: D3Config,
+    *,
+    agent: int,
+    goal_dist_prev_m: float,
+    goal_dist_m: float,
+    obst_dist_m: float,
+    raw_collision: bool,
+    success: bool,
+    terminal: bool,
+    ended_by: str | None,
+    phase: str,
+    next_state: int,
+    obst_dist_prev_m: float | None = None,
+) -> tuple[float, int | None] | None:
     """What one EXPERIENCE record teaches its source agent: ``(reward, next state or None if terminal)``, or None
     when it teaches nothing (the record that follows a goal reached or the decision limit: an action that has
     barely started). ``ended_by`` is why the host ended the trial ("goal", "collision", "decisions", None);
@@ -205,8 +244,16 @@ def record_update(cfg: D3Config, *, agent: int, goal_dist_prev_m: float, goal_di
     if terminal and ended_by in ("goal", "decisions"):
         return None
     collided = raw_collision or (terminal and ended_by == "collision")
-    reward = agent_reward(cfg, agent, d_prev_m=goal_dist_prev_m, d_now_m=goal_dist_m, reached=success,
-                          clearance_m=obst_dist_m, collided=collided, prev_clearance_m=obst_dist_prev_m)
+    reward = agent_reward(
+        cfg,
+        agent,
+        d_prev_m=goal_dist_prev_m,
+        d_now_m=goal_dist_m,
+        reached=success,
+        clearance_m=obst_dist_m,
+        collided=collided,
+        prev_clearance_m=obst_dist_prev_m,
+    )
     end = success or terminal or (collided and phase != "eval")
     return reward, None if end else next_state
 
@@ -231,8 +278,9 @@ def mirror_action(cfg: D3Config, a: int) -> int:
     return (cfg.rot.n - 1 - a // nt) * nt + a % nt
 
 
-def updates(cfg: D3Config, agent: int, q: np.ndarray, s: int, a: int, reward: float,
-            s_next: int | None) -> list[tuple[int, int]]:
+def updates(
+    cfg: D3Config, agent: int, q: np.ndarray, s: int, a: int, reward: float, s_next: int | None
+) -> list[tuple[int, int]]:
     """The entries one record updates, in order: (s, a) by eq. 4.1/4.3, and with ``learning.mirror`` also the
     mirrored experience (``mirror_state``, ``mirror_action``: the robot's problem is the same with left and
     right swapped, so the mirrored action from the mirrored state has the same reward and the mirrored outcome),
@@ -250,8 +298,10 @@ def updates(cfg: D3Config, agent: int, q: np.ndarray, s: int, a: int, reward: fl
 def initial_tables(cfg: D3Config) -> tuple[np.ndarray, np.ndarray]:
     """The agents' knowledge before training."""
     na = cfg.n_actions
-    return (np.full((cfg.n_states(GOAL), na), cfg.initial_q_goal),
-            np.full((cfg.n_states(OBSTACLE), na), cfg.initial_q_obstacle))
+    return (
+        np.full((cfg.n_states(GOAL), na), cfg.initial_q_goal),
+        np.full((cfg.n_states(OBSTACLE), na), cfg.initial_q_obstacle),
+    )
 
 
 # ---------------------------------------------------------------------- the reference

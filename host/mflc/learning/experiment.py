@@ -92,8 +92,13 @@ _SCHEMA: list[tuple[str, str, str, Callable[[Any], bool] | None, str]] = [
     ("decision.epsilon", "epsilon", "num", lambda v: 0 <= v <= 1, "must be in [0, 1]"),
     ("decision.greedy_rehearsal_from", "greedy_rehearsal_from", "num", lambda v: 0 <= v <= 1, "must be in [0, 1]"),
     ("decision.greedy_rehearsal_every", "greedy_rehearsal_every", "int", _nonneg, "must be >= 0"),
-    ("decision.greedy_rehearsal_all_from", "greedy_rehearsal_all_from", "num", lambda v: 0 <= v <= 1,
-     "must be in [0, 1]"),
+    (
+        "decision.greedy_rehearsal_all_from",
+        "greedy_rehearsal_all_from",
+        "num",
+        lambda v: 0 <= v <= 1,
+        "must be in [0, 1]",
+    ),
     ("knowledge.initial", "initial_knowledge", "str:constructed|random", None, ""),
     ("knowledge.constructed_pump", "constructed_pump", "num", None, ""),
     ("knowledge.constructed_centre", "constructed_centre", "num", None, ""),
@@ -121,10 +126,13 @@ _SCHEMA: list[tuple[str, str, str, Callable[[Any], bool] | None, str]] = [
 
 
 #: keys an experiment file may leave out, and the value they then take
-_OPTIONAL: dict[str, Any] = {"constraints.target_interval_m": None,
-                             # no greedy rehearsals (docs/D1_DESIGN.md 6c) unless the file asks for them
-                             "decision.greedy_rehearsal_from": 1.0, "decision.greedy_rehearsal_every": 0,
-                             "decision.greedy_rehearsal_all_from": 1.0}
+_OPTIONAL: dict[str, Any] = {
+    "constraints.target_interval_m": None,
+    # no greedy rehearsals (docs/D1_DESIGN.md 6c) unless the file asks for them
+    "decision.greedy_rehearsal_from": 1.0,
+    "decision.greedy_rehearsal_every": 0,
+    "decision.greedy_rehearsal_all_from": 1.0,
+}
 
 
 def _get(doc: dict[str, Any], dotted: str) -> tuple[bool, Any]:
@@ -186,10 +194,10 @@ def _convert(where: str, key: str, kind: str, v: Any) -> Any:
             raise bad("must be a list of [x_min, x_max, height_min, height_max]")
         out = []
         for i, b in enumerate(v):
-            if not (isinstance(b, list) and len(b) == 4 and all(_isnum(e) for e in b)
-                    and b[0] < b[1] and b[2] < b[3]):
-                raise ConfigError(f"{where}: {key}[{i}]: must be [x_min, x_max, height_min, height_max] "
-                                  f"with min < max, got {b!r}")
+            if not (isinstance(b, list) and len(b) == 4 and all(_isnum(e) for e in b) and b[0] < b[1] and b[2] < b[3]):
+                raise ConfigError(
+                    f"{where}: {key}[{i}]: must be [x_min, x_max, height_min, height_max] with min < max, got {b!r}"
+                )
             out.append(tuple(float(e) for e in b))
         return tuple(out)
     if kind in ("points2", "points3"):
@@ -228,8 +236,14 @@ def _dotted_keys(doc: dict[str, Any], pre: str = "") -> list[str]:
 RIG_TABLES = ("plant", "sensors")
 
 
-def parse_with(doc: dict[str, Any], schema: Schema, where: str, *, optional: dict[str, Any] | None = None,
-               free: tuple[str, ...] = RIG_TABLES) -> dict[str, Any]:
+def parse_with(
+    doc: dict[str, Any],
+    schema: Schema,
+    where: str,
+    *,
+    optional: dict[str, Any] | None = None,
+    free: tuple[str, ...] = RIG_TABLES,
+) -> dict[str, Any]:
     """Values of ``schema``'s keys from a parsed document (field -> value); ConfigError names the key that is
     missing, malformed, out of range or unknown (keys under the ``free`` tables are not checked here)."""
     optional = optional or {}
@@ -280,7 +294,7 @@ def parse_d1(doc: dict[str, Any], where: str = "<experiment>") -> D1Config:
     """Validate a parsed TOML document and build the D1Config; ConfigError names the offending key."""
     design = design_of(doc, where)
     if design != "D1":
-        raise ConfigError(f"{where}: experiment.design: must be \"D1\", got {design!r}")
+        raise ConfigError(f'{where}: experiment.design: must be "D1", got {design!r}')
     values = parse_with(doc, _SCHEMA, where, optional=_OPTIONAL)
     plant = doc.get("plant", {})
     values["plant_overrides"] = {k: v for k, v in plant.items() if k != "pole_length_m"}
@@ -294,8 +308,10 @@ def parse_d1(doc: dict[str, Any], where: str = "<experiment>") -> D1Config:
     if cfg.target_interval_m is None and cfg.target_guard_margin_m > 0 and cfg.cart_interval_m is not None:
         lo, hi = cfg.cart_interval_m
         if lo + cfg.target_guard_margin_m >= hi - cfg.target_guard_margin_m:
-            raise ConfigError(f"{where}: constraints.target_guard_margin_m: {cfg.target_guard_margin_m} m leaves no "
-                              f"target inside the cart interval {list(cfg.cart_interval_m)}")
+            raise ConfigError(
+                f"{where}: constraints.target_guard_margin_m: {cfg.target_guard_margin_m} m leaves no "
+                f"target inside the cart interval {list(cfg.cart_interval_m)}"
+            )
     if cfg.renewal_min_interval_s >= cfg.renewal_max_interval_s:
         raise ConfigError(f"{where}: decision.min_interval_s: must be < decision.max_interval_s")
     if cfg.mode == "episodes" and cfg.episodes_learning + cfg.episodes_eval == 0:

@@ -22,6 +22,7 @@ def trial_seed(seed: int, k: int) -> int:
     current state' in MODE)."""
     return (zlib.crc32(f"{seed}:{k}".encode()) & 0xFFFFFFFF) or 1
 
+
 _MASK64 = (1 << 64) - 1
 _MULT = 6364136223846793005
 #: the stream (initseq) the firmware seeds MODE's generator with

@@ -33,8 +33,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from mflc.errors import (LinkError, LinkTimeoutError, ProtocolError, SessionLostError, TableError,
-                         VersionMismatchError)
+from mflc.errors import LinkError, LinkTimeoutError, ProtocolError, SessionLostError, TableError, VersionMismatchError
 from mflc.link.transport import Transport, open_transport
 from mflc.protocol import messages as M
 from mflc.protocol.framing import Deframer, cobs_encode, encode_frame, encode_frame_v1
@@ -86,17 +85,17 @@ class FirmwareInfo:
 class LinkStats:
     """What the link did since the handshake (for a monitor; `as_dict()` for JSON)."""
 
-    requests: int = 0           #: requests sent (first transmissions)
-    retransmits: int = 0        #: request frames sent again
-    sensor_resends: int = 0     #: sensor frames sent again (the sensor or the actuator frame was lost)
-    timeouts: int = 0           #: waits that ran out and were retried
-    gaps: int = 0               #: ACK(SEQUENCE) received: the firmware missed a request and asked for it again
-    bad_frames_fw: int = 0      #: frames the firmware could not decode (its ERROR notices)
-    stale_replies: int = 0      #: replies to another request, or repeated ones, discarded
-    repeated_acts: int = 0      #: actuator frames of a tick already answered, discarded
-    exp_requests: int = 0       #: EXP_REQUESTs sent for missed EXPERIENCE records
-    exp_duplicates: int = 0     #: EXPERIENCE records received again, discarded
-    rx_errors: int = 0          #: frames this host could not decode (CRC, COBS, length...)
+    requests: int = 0  #: requests sent (first transmissions)
+    retransmits: int = 0  #: request frames sent again
+    sensor_resends: int = 0  #: sensor frames sent again (the sensor or the actuator frame was lost)
+    timeouts: int = 0  #: waits that ran out and were retried
+    gaps: int = 0  #: ACK(SEQUENCE) received: the firmware missed a request and asked for it again
+    bad_frames_fw: int = 0  #: frames the firmware could not decode (its ERROR notices)
+    stale_replies: int = 0  #: replies to another request, or repeated ones, discarded
+    repeated_acts: int = 0  #: actuator frames of a tick already answered, discarded
+    exp_requests: int = 0  #: EXP_REQUESTs sent for missed EXPERIENCE records
+    exp_duplicates: int = 0  #: EXPERIENCE records received again, discarded
+    rx_errors: int = 0  #: frames this host could not decode (CRC, COBS, length...)
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -346,12 +345,21 @@ class FirmwareClient:
 
     def _raise_for(self, m: M.Message, what: str) -> None:
         if isinstance(m, M.ErrorMsg) and m.code == M.Error.VERSION:
-            raise SessionLostError(f"{what}: the firmware no longer knows this session (it restarted, or another "
-                                   "host opened one): handshake and configure it again")
+            raise SessionLostError(
+                f"{what}: the firmware no longer knows this session (it restarted, or another "
+                "host opened one): handshake and configure it again"
+            )
         raise FirmwareRefused(m, what)  # type: ignore[arg-type]
 
-    def wait_for(self, types: type[M.Message] | tuple[type[M.Message], ...], timeout: float | None = None,
-                 what: str = "reply", keep: bool = True, *, seq: int | None = None) -> M.Message:
+    def wait_for(
+        self,
+        types: type[M.Message] | tuple[type[M.Message], ...],
+        timeout: float | None = None,
+        what: str = "reply",
+        keep: bool = True,
+        *,
+        seq: int | None = None,
+    ) -> M.Message:
         """The first queued/arriving message of one of `types` (with `seq`: the reply to that request; other
         replies of those types are stale and discarded); a refusal (ACK with a code, ERROR) raises
         FirmwareRefused. Sends nothing again: `request()` does.
@@ -375,14 +383,17 @@ class FirmwareClient:
                         skipped.append(m)
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise LinkTimeoutError(f"no {what} from the firmware within {self.timeout if timeout is None else timeout} s "
-                                           f"(is it running, on this port, at this baud rate?)")
+                    raise LinkTimeoutError(
+                        f"no {what} from the firmware within {self.timeout if timeout is None else timeout} s "
+                        f"(is it running, on this port, at this baud rate?)"
+                    )
                 self._pump(min(left, 0.05))
         finally:
             self._queue.extendleft(reversed(skipped))
 
-    def request(self, msg: M.Message, reply: type[M.Message] | tuple[type[M.Message], ...], what: str, *,
-                bulk_bytes: int = 0) -> M.Message:
+    def request(
+        self, msg: M.Message, reply: type[M.Message] | tuple[type[M.Message], ...], what: str, *, bulk_bytes: int = 0
+    ) -> M.Message:
         """Sends a request and returns its reply, sending it again (with every unanswered request before it)
         until the reply arrives; raises FirmwareRefused on a refusal, LinkTimeoutError after `timeout` s
         without an answer. `bulk_bytes`: bytes sent just before it (their transmission time is allowed for)."""
@@ -409,7 +420,9 @@ class FirmwareClient:
                         if ms == seq and m.code != _ACK_OK:
                             raise FirmwareRefused(m, what)
                         if m.code != _ACK_OK:
-                            skipped.append(m)  # a refusal of a request sent before (wait=False): raised by the next step
+                            skipped.append(
+                                m
+                            )  # a refusal of a request sent before (wait=False): raised by the next step
                         continue
                     if isinstance(m, M.ErrorMsg):
                         self._raise_for(m, what)
@@ -424,8 +437,10 @@ class FirmwareClient:
                     due = now + rto
                 elif now >= due:
                     if now >= give_up:
-                        raise LinkTimeoutError(f"no answer to {what} from the firmware within {self.timeout} s "
-                                               f"({tries} tries: is it running, on this port, at this baud rate?)")
+                        raise LinkTimeoutError(
+                            f"no answer to {what} from the firmware within {self.timeout} s "
+                            f"({tries} tries: is it running, on this port, at this baud rate?)"
+                        )
                     self.stats.timeouts += 1
                     self._retransmit()
                     tries += 1
@@ -468,25 +483,41 @@ class FirmwareClient:
                 if ack is not None:
                     break
                 if time.monotonic() >= deadline:
-                    raise LinkTimeoutError(f"the firmware did not answer HELLO within {timeout} s (silent peer: "
-                                           "wrong port, not flashed, or not running)")
+                    raise LinkTimeoutError(
+                        f"the firmware did not answer HELLO within {timeout} s (silent peer: "
+                        "wrong port, not flashed, or not running)"
+                    )
         finally:
             self._rx.accept_v1 = False
         if ack.protocol_version != M.PROTOCOL_VERSION or ack.schema_hash != M.SCHEMA_HASH:
             raise VersionMismatchError(
                 f"protocol mismatch: host speaks v{M.PROTOCOL_VERSION} (schema 0x{M.SCHEMA_HASH:08X}), firmware "
                 f"v{ack.protocol_version} (schema 0x{ack.schema_hash:08X}); rebuild/flash the firmware from this "
-                "checkout or use a host of the firmware's version")
+                "checkout or use a host of the firmware's version"
+            )
         self._queue.clear()
         self._out = bytearray()
         self.stats = LinkStats()
         self._reset_session()
         board = {b.value: b.name for b in M.Board}.get(ack.board, str(ack.board))
         design = {d.value: d.name for d in M.Design}.get(ack.design, str(ack.design))
-        self.info = FirmwareInfo(ack.protocol_version, ack.schema_hash, ack.build_id, board, design, ack.max_tables,
-                                 ack.table_capacity, ack.max_payload)
-        log.info("firmware: protocol v%d, schema 0x%08X, board %s, design %s", self.info.protocol_version,
-                 self.info.schema_hash, self.info.board, self.info.design)
+        self.info = FirmwareInfo(
+            ack.protocol_version,
+            ack.schema_hash,
+            ack.build_id,
+            board,
+            design,
+            ack.max_tables,
+            ack.table_capacity,
+            ack.max_payload,
+        )
+        log.info(
+            "firmware: protocol v%d, schema 0x%08X, board %s, design %s",
+            self.info.protocol_version,
+            self.info.schema_hash,
+            self.info.board,
+            self.info.design,
+        )
         return self.info
 
     def _wait_hello_ack(self, nonce: int, timeout: float) -> M.HelloAckMsg | None:
@@ -512,8 +543,9 @@ class FirmwareClient:
         info = M.PARAMS.get(name)
         if info is None:
             raise ProtocolError(f"unknown parameter {name!r}; known: {', '.join(sorted(M.PARAMS))}")
-        r = self.request(M.ParamSetMsg(param_id=info.id, value=info.to_raw(value)), M.ParamValueMsg,
-                         f"PARAM_SET {name}")
+        r = self.request(
+            M.ParamSetMsg(param_id=info.id, value=info.to_raw(value)), M.ParamValueMsg, f"PARAM_SET {name}"
+        )
         return info.from_raw(r.value)  # type: ignore[attr-defined]
 
     def set_params(self, values: dict[str, float]) -> None:
@@ -549,8 +581,15 @@ class FirmwareClient:
         assert self.last_heartbeat is not None
         return self.last_heartbeat
 
-    def set_mode(self, mode: M.Mode, policy: M.Policy = M.Policy.GREEDY, *, epsilon: float = 0.0, seed: int = 0,
-                 wait: bool = True) -> None:
+    def set_mode(
+        self,
+        mode: M.Mode,
+        policy: M.Policy = M.Policy.GREEDY,
+        *,
+        epsilon: float = 0.0,
+        seed: int = 0,
+        wait: bool = True,
+    ) -> None:
         """MODE; with wait=False it is only queued (in lockstep it takes effect before the next sensor frame,
         and a refusal surfaces as FirmwareRefused from the next step)."""
         eps = min(65535, max(0, int(round(epsilon * 65535))))
@@ -560,8 +599,9 @@ class FirmwareClient:
         else:
             self.send(msg, flush=False)
 
-    def episode(self, command: int, episode: int = 0, target: tuple[float, float] = (0.0, 0.0), *,
-                wait: bool = True) -> None:
+    def episode(
+        self, command: int, episode: int = 0, target: tuple[float, float] = (0.0, 0.0), *, wait: bool = True
+    ) -> None:
         """EPISODE: 1 start, 2 end, 3 initialise (constraint the host detected)."""
         tgt = tuple(int(round(v * 1000)) for v in target)
         msg = M.EpisodeMsg(command=command, episode=episode & 0xFFFFFFFF, target=tgt)
@@ -595,19 +635,30 @@ class FirmwareClient:
         """True if the firmware's active table holds exactly `entries` (a dense int16 table)."""
         return self.table_crc(table_id) == self.image_crc(entries)
 
-    def ensure_table(self, table_id: int, entries: np.ndarray, *, version: int, disc_hash: int,
-                     frac_bits: int = 12) -> M.TableStatusMsg:
+    def ensure_table(
+        self, table_id: int, entries: np.ndarray, *, version: int, disc_hash: int, frac_bits: int = 12
+    ) -> M.TableStatusMsg:
         """Makes the firmware's active table `entries`: nothing is sent if it holds them already (a resume
         against a running firmware), else a push with `version` or, if the firmware's is not older, its
         version + 1. Returns the final TABLE_STATUS."""
         st = self.table_status(table_id)
         if st.active_version > 0 and st.active_crc32 == self.image_crc(entries) and st.state != M.TableState.READY:
             return st
-        return self.push_table(table_id, entries, version=max(version, st.active_version + 1), disc_hash=disc_hash,
-                               frac_bits=frac_bits)
+        return self.push_table(
+            table_id, entries, version=max(version, st.active_version + 1), disc_hash=disc_hash, frac_bits=frac_bits
+        )
 
-    def push_table(self, table_id: int, entries: np.ndarray, *, version: int, disc_hash: int, frac_bits: int = 12,
-                   drop_chunks: Iterable[int] = (), max_rounds: int = 200) -> M.TableStatusMsg:
+    def push_table(
+        self,
+        table_id: int,
+        entries: np.ndarray,
+        *,
+        version: int,
+        disc_hash: int,
+        frac_bits: int = 12,
+        drop_chunks: Iterable[int] = (),
+        max_rounds: int = 200,
+    ) -> M.TableStatusMsg:
         """Transfers a dense int16 table [state][action] and commits it; resends chunks the firmware lacks.
 
         `drop_chunks` skips those chunks (of the first round's chunking) on the first round (to exercise the
@@ -618,9 +669,19 @@ class FirmwareClient:
             raise TableError(f"table must be 2-D [state][action], got shape {a.shape}")
         image = a.tobytes()
         crc = zlib.crc32(image) & 0xFFFFFFFF
-        begin = M.TableBeginMsg(table_id=table_id, version=version, kind=0, n_states=a.shape[0],
-                                n_actions=a.shape[1], frac_bits=frac_bits, default_value=0, n_records=0,
-                                disc_hash=disc_hash, size=len(image), crc32=crc)
+        begin = M.TableBeginMsg(
+            table_id=table_id,
+            version=version,
+            kind=0,
+            n_states=a.shape[0],
+            n_actions=a.shape[1],
+            frac_bits=frac_bits,
+            default_value=0,
+            n_records=0,
+            disc_hash=disc_hash,
+            size=len(image),
+            crc32=crc,
+        )
         return self._transfer(begin, image, drop_chunks, max_rounds)
 
     def chunk_size(self) -> int:
@@ -637,8 +698,9 @@ class FirmwareClient:
                 best, best_n = v, n
         return best_n
 
-    def _transfer(self, begin: M.TableBeginMsg, image: bytes, drop_chunks: Iterable[int] = (),
-                  max_rounds: int = 200) -> M.TableStatusMsg:
+    def _transfer(
+        self, begin: M.TableBeginMsg, image: bytes, drop_chunks: Iterable[int] = (), max_rounds: int = 200
+    ) -> M.TableStatusMsg:
         """TABLE_BEGIN, the chunks (resending the granules TABLE_STATUS reports missing), TABLE_COMMIT."""
         self.request(begin, M.TableStatusMsg, "TABLE_BEGIN")
         bseq = begin.seq
@@ -666,8 +728,9 @@ class FirmwareClient:
                 self.send(M.TableChunkMsg(table_id=begin.table_id, offset=off, seq=bseq, data=data), flush=False)
                 sent += len(data) + 16
             first = False
-            st: M.TableStatusMsg = self.request(M.TableQueryMsg(table_id=begin.table_id), M.TableStatusMsg,
-                                                "TABLE_QUERY", bulk_bytes=sent)  # type: ignore[assignment]
+            st: M.TableStatusMsg = self.request(
+                M.TableQueryMsg(table_id=begin.table_id), M.TableStatusMsg, "TABLE_QUERY", bulk_bytes=sent
+            )  # type: ignore[assignment]
             if st.state != M.TableState.RECEIVING or st.missing == 0:
                 break
             before = len(missing)
@@ -681,14 +744,29 @@ class FirmwareClient:
                     self._byte_err = min(0.2, max(self._byte_err, p))
             stalled = stalled + 1 if len(missing) >= before else 0
             if stalled >= 20:
-                raise TableError(f"table transfer makes no progress: {len(missing)} of {n_gran} granules still "
-                                 "missing after 20 rounds (link too noisy?)")
-        return self.request(M.TableCommitMsg(table_id=begin.table_id), M.TableStatusMsg,  # type: ignore[return-value]
-                            "TABLE_COMMIT")
+                raise TableError(
+                    f"table transfer makes no progress: {len(missing)} of {n_gran} granules still "
+                    "missing after 20 rounds (link too noisy?)"
+                )
+        return self.request(
+            M.TableCommitMsg(table_id=begin.table_id),
+            M.TableStatusMsg,  # type: ignore[return-value]
+            "TABLE_COMMIT",
+        )
 
-    def push_sparse_table(self, table_id: int, rows: dict[int, Iterable[int]], *, n_states: int, n_actions: int,
-                          version: int, disc_hash: int, default_value: int = 0, frac_bits: int = 12,
-                          max_rounds: int = 200) -> M.TableStatusMsg:
+    def push_sparse_table(
+        self,
+        table_id: int,
+        rows: dict[int, Iterable[int]],
+        *,
+        n_states: int,
+        n_actions: int,
+        version: int,
+        disc_hash: int,
+        default_value: int = 0,
+        frac_bits: int = 12,
+        max_rounds: int = 200,
+    ) -> M.TableStatusMsg:
         """Transfers a sparse table (kind 1, firmware/core/qtable.h) and commits it.
 
         `rows` maps state index -> its n_actions int16 entries; every other state reads `default_value`.
@@ -705,9 +783,19 @@ class FirmwareClient:
             image += rec + bytes(stride - len(rec))
         image = bytes(image)
         crc = zlib.crc32(image) & 0xFFFFFFFF
-        begin = M.TableBeginMsg(table_id=table_id, version=version, kind=1, n_states=n_states,
-                                n_actions=n_actions, frac_bits=frac_bits, default_value=default_value,
-                                n_records=len(rows), disc_hash=disc_hash, size=len(image), crc32=crc)
+        begin = M.TableBeginMsg(
+            table_id=table_id,
+            version=version,
+            kind=1,
+            n_states=n_states,
+            n_actions=n_actions,
+            frac_bits=frac_bits,
+            default_value=default_value,
+            n_records=len(rows),
+            disc_hash=disc_hash,
+            size=len(image),
+            crc32=crc,
+        )
         return self._transfer(begin, image, (), max_rounds)
 
     def pull_table(self, table_id: int, n_states: int, n_actions: int) -> np.ndarray:
@@ -723,8 +811,9 @@ class FirmwareClient:
             out += ch.data  # type: ignore[attr-defined]
         return np.frombuffer(bytes(out), dtype="<i2").reshape(n_states, n_actions).copy()
 
-    def pull_sparse_table(self, table_id: int, n_records: int, n_states: int, n_actions: int,
-                          default_value: int = 0) -> np.ndarray:
+    def pull_sparse_table(
+        self, table_id: int, n_records: int, n_states: int, n_actions: int, default_value: int = 0
+    ) -> np.ndarray:
         """Reads the active sparse table's ``n_records`` records back with TABLE_READ, as the dense int16 table
         [state][action] it stands for (absent states: ``default_value``)."""
         stride = (4 + 2 * n_actions + 3) & ~3
@@ -739,11 +828,11 @@ class FirmwareClient:
             out += ch.data  # type: ignore[attr-defined]
         dense = np.full((n_states, n_actions), default_value, dtype=np.int16)
         for i in range(n_records):
-            rec = bytes(out[i * stride:(i + 1) * stride])
+            rec = bytes(out[i * stride : (i + 1) * stride])
             (s,) = struct.unpack_from("<I", rec)
             if s >= n_states:
                 raise TableError(f"sparse record {i}: state {s} beyond the table's {n_states}")
-            dense[s] = np.frombuffer(rec[4:4 + 2 * n_actions], dtype="<i2")
+            dense[s] = np.frombuffer(rec[4 : 4 + 2 * n_actions], dtype="<i2")
         return dense
 
     # -------------------------------------------------------------------------------- lockstep
@@ -751,8 +840,9 @@ class FirmwareClient:
     _CART_ID = bytes((M.HilCartMsg.ID,))
     _CART_EXTRA = bytes((M.HilCartMsg.CRC_EXTRA,))
 
-    def step_cart(self, tick: int, x: float, xdot: float, theta: float, omega: float,
-                  timeout: float | None = None) -> tuple[M.ActCartMsg, list[M.ExperienceMsg]]:
+    def step_cart(
+        self, tick: int, x: float, xdot: float, theta: float, omega: float, timeout: float | None = None
+    ) -> tuple[M.ActCartMsg, list[M.ExperienceMsg]]:
         """One lockstep tick of the cart-pendulum: sends HIL_CART (SI values, scaled and saturated by the schema's
         codec), returns the ACT_CART for that tick and the experience records emitted during it (pending
         buffered messages, e.g. Q updates, go first)."""
@@ -771,8 +861,9 @@ class FirmwareClient:
         self.t.write(data)
         return self._await_reply(tick & 0xFFFF, M.ActCartMsg, "HIL_CART", timeout, frame)  # type: ignore[return-value]
 
-    def step_hil(self, msg: M.Message, reply_type: type[M.Message], timeout: float | None = None,
-                 *, flush: bool = True) -> tuple[M.Message, list[M.ExperienceMsg]]:
+    def step_hil(
+        self, msg: M.Message, reply_type: type[M.Message], timeout: float | None = None, *, flush: bool = True
+    ) -> tuple[M.Message, list[M.ExperienceMsg]]:
         """One lockstep tick of any design: sends the HIL sensor frame `msg` (its `tick` field is the tick
         number), returns the `reply_type` actuator frame echoing that tick and the experience records emitted
         during the tick. The sensor frame is sent again until that actuator frame arrives (the firmware never
@@ -790,8 +881,9 @@ class FirmwareClient:
                 self.flush()
         return self._await_reply(msg.tick & 0xFFFF, reply_type, msg.NAME, timeout, again)  # type: ignore[attr-defined]
 
-    def _await_reply(self, want: int, reply_type: type[M.Message], what: str, timeout: float | None,
-                     again: bytes | M.Message) -> tuple[M.Message, list[M.ExperienceMsg]]:
+    def _await_reply(
+        self, want: int, reply_type: type[M.Message], what: str, timeout: float | None, again: bytes | M.Message
+    ) -> tuple[M.Message, list[M.ExperienceMsg]]:
         """The `reply_type` frame echoing tick `want` and the experience records of the tick, resending the
         sensor frame `again` (and unanswered requests before it) until they are in."""
         exps: list[M.ExperienceMsg] = []
@@ -863,8 +955,10 @@ class FirmwareClient:
                 due = now + rto
             elif now >= due:
                 if now >= give_up:
-                    raise LinkTimeoutError(f"lockstep: no {reply_type.NAME} for tick {want} within "
-                                           f"{self.timeout if timeout is None else timeout} s")
+                    raise LinkTimeoutError(
+                        f"lockstep: no {reply_type.NAME} for tick {want} within "
+                        f"{self.timeout if timeout is None else timeout} s"
+                    )
                 self.stats.timeouts += 1
                 self._retransmit(None, again)
                 self.stats.sensor_resends += 1
@@ -884,22 +978,40 @@ class FirmwareClient:
         self.stats.exp_requests += 1
         ack = self.request(M.ExpRequestMsg(from_seq=want_from), M.AckMsg, f"{what}: EXP_REQUEST")
         if ack.code == M.Error.RANGE:  # type: ignore[attr-defined]
-            raise ProtocolError(f"experience records from {want_from} are gone from the firmware's ring "
-                                f"(oldest kept {ack.detail}): learning updates were lost")  # type: ignore[attr-defined]
+            raise ProtocolError(
+                f"experience records from {want_from} are gone from the firmware's ring "
+                f"(oldest kept {ack.detail}): learning updates were lost"  # type: ignore[attr-defined]
+            )  # type: ignore[attr-defined]
 
-    def step_drone(self, tick: int, pos: tuple[float, float, float], vel: tuple[float, float, float],
-                   att: tuple[float, float, float], timeout: float | None = None
-                   ) -> tuple[M.ActDroneMsg, list[M.ExperienceMsg]]:
+    def step_drone(
+        self,
+        tick: int,
+        pos: tuple[float, float, float],
+        vel: tuple[float, float, float],
+        att: tuple[float, float, float],
+        timeout: float | None = None,
+    ) -> tuple[M.ActDroneMsg, list[M.ExperienceMsg]]:
         """One lockstep tick of the drone (HIL_DRONE -> ACT_DRONE); SI units in the schema's frame (m, m/s, rad)."""
         msg = M.HilDroneMsg.from_si(tick & 0xFFFF, pos, vel, att)
         return self.step_hil(msg, M.ActDroneMsg, timeout)  # type: ignore[return-value]
 
-    def step_robot(self, tick: int, x: float, y: float, heading: float, goal_dist: float, goal_bearing: float,
-                   obst_dist: float, obst_bearing: float, flags: int = 0, timeout: float | None = None
-                   ) -> tuple[M.ActRobotMsg, list[M.ExperienceMsg]]:
+    def step_robot(
+        self,
+        tick: int,
+        x: float,
+        y: float,
+        heading: float,
+        goal_dist: float,
+        goal_bearing: float,
+        obst_dist: float,
+        obst_bearing: float,
+        flags: int = 0,
+        timeout: float | None = None,
+    ) -> tuple[M.ActRobotMsg, list[M.ExperienceMsg]]:
         """One lockstep tick of the mobile robot (HIL_ROBOT -> ACT_ROBOT); SI units (m, rad)."""
-        msg = M.HilRobotMsg.from_si(tick & 0xFFFF, x, y, heading, goal_dist, goal_bearing, obst_dist, obst_bearing,
-                                    flags & 0xFF)
+        msg = M.HilRobotMsg.from_si(
+            tick & 0xFFFF, x, y, heading, goal_dist, goal_bearing, obst_dist, obst_bearing, flags & 0xFF
+        )
         return self.step_hil(msg, M.ActRobotMsg, timeout)  # type: ignore[return-value]
 
     def pump(self, timeout: float) -> bool:
@@ -924,5 +1036,12 @@ def open_firmware(conn: str, **kw: object) -> FirmwareClient:
     return fw
 
 
-__all__ = ["FirmwareClient", "FirmwareInfo", "FirmwareRefused", "LinkError", "LinkStats", "SessionLostError",
-           "open_firmware"]
+__all__ = [
+    "FirmwareClient",
+    "FirmwareInfo",
+    "FirmwareRefused",
+    "LinkError",
+    "LinkStats",
+    "SessionLostError",
+    "open_firmware",
+]

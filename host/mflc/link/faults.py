@@ -76,8 +76,8 @@ class Faults:
     """A parsed fault specification: both directions, the seed and the cuts."""
 
     seed: int = 0
-    up: FaultSpec = field(default_factory=FaultSpec)      #: host -> firmware
-    down: FaultSpec = field(default_factory=FaultSpec)    #: firmware -> host
+    up: FaultSpec = field(default_factory=FaultSpec)  #: host -> firmware
+    down: FaultSpec = field(default_factory=FaultSpec)  #: firmware -> host
     cuts: list[tuple[float, float]] = field(default_factory=list)  #: (start, duration) in s after opening
 
 
@@ -98,12 +98,14 @@ def parse_faults(query: str) -> Faults:
                 continue
             side, _, name = key.rpartition(".")
             if name not in DIRECTION_KEYS or side not in ("", "up", "down"):
-                raise LinkError(f"faults: unknown key {key!r}; known: seed, cut, and {', '.join(DIRECTION_KEYS)} "
-                                "(each optionally prefixed up. or down.)")
+                raise LinkError(
+                    f"faults: unknown key {key!r}; known: seed, cut, and {', '.join(DIRECTION_KEYS)} "
+                    "(each optionally prefixed up. or down.)"
+                )
             v: float = int(val) if name == "burst_len" else float(val)
             if name in ("corrupt", "burst", "bytedrop", "drop", "dup", "delay") and not 0.0 <= v < 1.0:
                 raise LinkError(f"faults: {key}={val} is not a probability in [0, 1)")
-            for spec in ((f.up, f.down) if not side else (f.up,) if side == "up" else (f.down,)):
+            for spec in (f.up, f.down) if not side else (f.up,) if side == "up" else (f.down,):
                 setattr(spec, name, v)
         except ValueError as e:
             raise LinkError(f"faults: bad value in {item!r}: {e}") from None
@@ -317,7 +319,7 @@ class FaultTransport(Transport):
 
 def split_conn(conn: str) -> tuple[str, str]:
     """``faults:CONN?QUERY`` -> (CONN, QUERY); the fault query is the part after the last '?'."""
-    rest = conn[len("faults:"):] if conn.startswith("faults:") else conn
+    rest = conn[len("faults:") :] if conn.startswith("faults:") else conn
     inner, sep, query = rest.rpartition("?")
     if not sep:
         return rest, ""
@@ -378,8 +380,9 @@ def _serve(listen: str, conn: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mflc.link.faults",
-                                 description="A seeded fault-injecting TCP proxy in front of a firmware link.")
+    ap = argparse.ArgumentParser(
+        prog="python -m mflc.link.faults", description="A seeded fault-injecting TCP proxy in front of a firmware link."
+    )
     ap.add_argument("--listen", default="127.0.0.1:5760", help="HOST:PORT the host connects to (socket://...)")
     ap.add_argument("conn", help="CONN?KEY=VALUE&... : the firmware link and the faults (see this module)")
     a = ap.parse_args(argv)

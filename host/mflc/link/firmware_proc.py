@@ -174,8 +174,10 @@ class FirmwareProcess:
                         return line
                 left = deadline - time.monotonic()
                 if left <= 0 or (self.proc is not None and self.proc.poll() is not None):
-                    raise FirmwareError(f"firmware process did not report '{text}'; exit status "
-                                        f"{self.returncode}; stderr: {''.join(self._stderr_lines)!r}")
+                    raise FirmwareError(
+                        f"firmware process did not report '{text}'; exit status "
+                        f"{self.returncode}; stderr: {''.join(self._stderr_lines)!r}"
+                    )
                 self._stderr_cond.wait(min(left, 0.05))
 
     def _wait_stderr_line(self, prefix: str, timeout: float) -> str:
@@ -185,12 +187,16 @@ class FirmwareProcess:
             while True:
                 for line in self._stderr_lines:
                     if line.startswith(prefix):
-                        return line[len(prefix):].strip()
+                        return line[len(prefix) :].strip()
                 left = deadline - time.monotonic()
-                if left <= 0 or (self.proc is not None and self.proc.poll() is not None
-                                 and not (self._stderr_thread is not None and self._stderr_thread.is_alive())):
-                    raise FirmwareError(f"no '{prefix.strip()}' line from the firmware; stderr: "
-                                        f"{''.join(self._stderr_lines)!r}")
+                if left <= 0 or (
+                    self.proc is not None
+                    and self.proc.poll() is not None
+                    and not (self._stderr_thread is not None and self._stderr_thread.is_alive())
+                ):
+                    raise FirmwareError(
+                        f"no '{prefix.strip()}' line from the firmware; stderr: {''.join(self._stderr_lines)!r}"
+                    )
                 self._stderr_cond.wait(min(left, 0.05))
 
     # ---- link ----
@@ -294,9 +300,16 @@ class NativeFirmware(FirmwareProcess):
 
     LINKS = ("pipe", "socketpair", "unix", "pty", "tcp")
 
-    def __init__(self, binary: str | os.PathLike | None = None, link: str = "pipe", args: tuple[str, ...] = (),
-                 pin_cpu: int | None = None, start_timeout: float = 5.0, env: dict | None = None,
-                 connect: bool = True) -> None:
+    def __init__(
+        self,
+        binary: str | os.PathLike | None = None,
+        link: str = "pipe",
+        args: tuple[str, ...] = (),
+        pin_cpu: int | None = None,
+        start_timeout: float = 5.0,
+        env: dict | None = None,
+        connect: bool = True,
+    ) -> None:
         super().__init__()
         if link not in self.LINKS:
             raise FirmwareError(f"link must be one of {self.LINKS}, not {link!r}")
@@ -304,23 +317,23 @@ class NativeFirmware(FirmwareProcess):
             raise FirmwareError("connect=False needs link='pty' or link='tcp'")
         self.binary = Path(binary) if binary is not None else native_build_dir() / "mflc_fw"
         if not self.binary.exists():
-            raise FirmwareError(f"native firmware not built: {self.binary}; build it (tools/build.sh in a checkout) "
-                                "and give its path (native:PATH) or its directory ($MFLC_BUILD_NATIVE)")
+            raise FirmwareError(
+                f"native firmware not built: {self.binary}; build it (tools/build.sh in a checkout) "
+                "and give its path (native:PATH) or its directory ($MFLC_BUILD_NATIVE)"
+            )
         self.link = link
         pre = _taskset_prefix(_pin_from_env(pin_cpu))
         exe = [*pre, str(self.binary)]
         try:
             if link == "pipe":
-                self._start([*exe, "--link", "stdio", *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            env=env)
+                self._start([*exe, "--link", "stdio", *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
                 assert self.proc is not None and self.proc.stdin is not None and self.proc.stdout is not None
                 self._keep = [self.proc.stdin, self.proc.stdout]
                 self._rfd, self._wfd = self.proc.stdout.fileno(), self.proc.stdin.fileno()
             elif link == "socketpair":
                 mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
                 fd = theirs.fileno()
-                self._start([*exe, "--link", f"fd:{fd},{fd}", *args], pass_fds=(fd,), stdin=subprocess.DEVNULL,
-                            env=env)
+                self._start([*exe, "--link", f"fd:{fd},{fd}", *args], pass_fds=(fd,), stdin=subprocess.DEVNULL, env=env)
                 theirs.close()
                 self._keep = [mine]
                 self._rfd = self._wfd = mine.fileno()
@@ -385,21 +398,33 @@ class QemuFirmware(FirmwareProcess):
     before it goes to files: ``serial_output(i)`` reads port i's.
     """
 
-    def __init__(self, image: str | os.PathLike | None = None, icount: str | None = DEFAULT_ICOUNT,
-                 machine: str = "netduinoplus2", extra_args: tuple[str, ...] = (), pin_cpu: int | None = None,
-                 qemu: str | None = None, start_timeout: float = 10.0, link: str = "unix",
-                 connect: bool = True, serial_index: int = 0) -> None:
+    def __init__(
+        self,
+        image: str | os.PathLike | None = None,
+        icount: str | None = DEFAULT_ICOUNT,
+        machine: str = "netduinoplus2",
+        extra_args: tuple[str, ...] = (),
+        pin_cpu: int | None = None,
+        qemu: str | None = None,
+        start_timeout: float = 10.0,
+        link: str = "unix",
+        connect: bool = True,
+        serial_index: int = 0,
+    ) -> None:
         super().__init__()
         if link not in ("unix", "tcp", "pty"):
             raise FirmwareError(f"link must be 'unix', 'tcp' or 'pty', not {link!r}")
         self.image = Path(image) if image is not None else stm32_build_dir() / "mflc_fw.elf"
         if not self.image.exists():
-            raise FirmwareError(f"STM32F405 image not built: {self.image}; build it (tools/build.sh in a checkout) "
-                                "and give its path (qemu:ELF) or its directory ($MFLC_BUILD_STM32)")
+            raise FirmwareError(
+                f"STM32F405 image not built: {self.image}; build it (tools/build.sh in a checkout) "
+                "and give its path (qemu:ELF) or its directory ($MFLC_BUILD_STM32)"
+            )
         exe = qemu or os.environ.get("MFLC_QEMU", "qemu-system-arm")
         if shutil.which(exe) is None:
-            raise FirmwareError(f"{exe} not found: install QEMU (Debian: apt-get install qemu-system-arm) or set "
-                                "$MFLC_QEMU to its path")
+            raise FirmwareError(
+                f"{exe} not found: install QEMU (Debian: apt-get install qemu-system-arm) or set $MFLC_QEMU to its path"
+            )
         self._tmpdir = tempfile.TemporaryDirectory(prefix="mflc-qemu-")
         self.socket_path = os.path.join(self._tmpdir.name, "uart.sock")
         if link == "pty":
@@ -411,13 +436,28 @@ class QemuFirmware(FirmwareProcess):
         else:
             chardev = f"socket,id=s0,path={self.socket_path},server=on,wait=on"
             self.url = self.socket_path
-        argv = [*_taskset_prefix(_pin_from_env(pin_cpu)), exe, "-M", machine, "-nographic", "-monitor", "none",
-                "-kernel", str(self.image),
-                "-chardev", chardev,
-                *[a for i in range(serial_index)
-                  for a in ("-serial", f"file:{os.path.join(self._tmpdir.name, f'serial{i}.out')}")],
-                "-serial", "chardev:s0",
-                "-semihosting-config", "enable=on,target=native"]
+        argv = [
+            *_taskset_prefix(_pin_from_env(pin_cpu)),
+            exe,
+            "-M",
+            machine,
+            "-nographic",
+            "-monitor",
+            "none",
+            "-kernel",
+            str(self.image),
+            "-chardev",
+            chardev,
+            *[
+                a
+                for i in range(serial_index)
+                for a in ("-serial", f"file:{os.path.join(self._tmpdir.name, f'serial{i}.out')}")
+            ],
+            "-serial",
+            "chardev:s0",
+            "-semihosting-config",
+            "enable=on,target=native",
+        ]
         if icount:
             argv += ["-icount", icount]
         argv += list(extra_args)
@@ -451,11 +491,12 @@ class QemuFirmware(FirmwareProcess):
             self.close(0.5)
             raise
 
-
     def serial_output(self, index: int) -> bytes:
         """What the guest wrote so far to serial port `index` (< serial_index) of this QEMU."""
         if self._tmpdir is None:
-            raise FirmwareError("serial_output: this QEMU was closed (its serial files are gone); read them before close()")
+            raise FirmwareError(
+                "serial_output: this QEMU was closed (its serial files are gone); read them before close()"
+            )
         path = os.path.join(self._tmpdir.name, f"serial{index}.out")
         try:
             with open(path, "rb") as f:
@@ -474,7 +515,9 @@ def main(argv: list[str] | None = None) -> int:
     """
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m mflc.link.firmware_proc", description=(main.__doc__ or "").split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m mflc.link.firmware_proc", description=(main.__doc__ or "").split("\n")[0]
+    )
     ap.add_argument("kind", choices=("native", "qemu"))
     ap.add_argument("--image", help="firmware binary (default build/native/mflc_fw or build/stm32/mflc_fw.elf)")
     ap.add_argument("--link", choices=("pty", "tcp"), default="tcp")

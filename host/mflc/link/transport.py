@@ -95,7 +95,9 @@ class ProcessTransport(Transport):
         except OSError as e:
             raise LinkError(f"firmware process link failed: {e}") from e
         if not data:
-            raise LinkError(f"firmware process ended (status {self.proc.returncode}); stderr: {self.proc.stderr_text()[-500:]!r}")
+            raise LinkError(
+                f"firmware process ended (status {self.proc.returncode}); stderr: {self.proc.stderr_text()[-500:]!r}"
+            )
         return data
 
     def close(self) -> None:
@@ -199,8 +201,17 @@ class CanTransport(Transport):
 
     is_message_based = True
 
-    def __init__(self, interface: str, channel: str, node: int = 1, fd: bool = False, *, log: str | None = None,
-                 proc: Any = None, **bus_kw: Any) -> None:
+    def __init__(
+        self,
+        interface: str,
+        channel: str,
+        node: int = 1,
+        fd: bool = False,
+        *,
+        log: str | None = None,
+        proc: Any = None,
+        **bus_kw: Any,
+    ) -> None:
         import can
 
         if not 1 <= int(node) <= 7:
@@ -245,8 +256,15 @@ class CanTransport(Transport):
 
         self._tid = (self._tid + 1) & 0x1F
         for ident, data in encode_can(msg, self.node, fd=self.fd, transfer_id=self._tid):
-            frame = can.Message(arbitration_id=ident, data=data, is_extended_id=False, is_fd=self.fd,
-                                timestamp=time.time(), is_rx=False, channel=self.channel)
+            frame = can.Message(
+                arbitration_id=ident,
+                data=data,
+                is_extended_id=False,
+                is_fd=self.fd,
+                timestamp=time.time(),
+                is_rx=False,
+                channel=self.channel,
+            )
             try:
                 self.bus.send(frame)
             except can.CanError as e:
@@ -329,12 +347,18 @@ def open_can(conn: str, **kw: Any) -> CanTransport:
 
         try:
             if channel == "native":
-                proc = NativeFirmware(kw.get("binary") or _native_binary(), link="pty", connect=False,
-                                      args=("--bus", "slcan", "--can-node", str(node)), pin_cpu=kw.get("pin_cpu"))
+                proc = NativeFirmware(
+                    kw.get("binary") or _native_binary(),
+                    link="pty",
+                    connect=False,
+                    args=("--bus", "slcan", "--can-node", str(node)),
+                    pin_cpu=kw.get("pin_cpu"),
+                )
             else:
                 # USART1 on a pty (QEMU's -chardev pty); link="tcp" (socket://) measured slower here
-                proc = QemuFirmware(kw.get("image") or _slcan_image(), link="pty",
-                                    pin_cpu=kw.get("pin_cpu"), icount=kw.get("icount"))
+                proc = QemuFirmware(
+                    kw.get("image") or _slcan_image(), link="pty", pin_cpu=kw.get("pin_cpu"), icount=kw.get("icount")
+                )
         except (FirmwareError, OSError) as e:
             raise LinkError(f"cannot start the {channel} firmware for SLCAN: {e}") from e
         if proc.url is None:  # connect=False on a pty always sets it
@@ -390,7 +414,7 @@ def open_transport(conn: str, **kw: Any) -> Transport:
     if conn.startswith("can:"):
         return open_can(conn, **kw)
     if conn.startswith("serial:"):
-        u = urlsplit(conn[len("serial:"):])
+        u = urlsplit(conn[len("serial:") :])
         q = {k: v[-1] for k, v in parse_qs(u.query).items()}
         return SerialTransport(u.path, baudrate=int(q.get("baud", 115200)))
     if conn.startswith("pty:"):
@@ -399,5 +423,7 @@ def open_transport(conn: str, **kw: Any) -> Transport:
         if conn.startswith("/dev/") and not os.path.exists(conn):
             raise LinkError(f"no such device: {conn} (is the board plugged in? ls /dev/ttyACM* /dev/ttyUSB*)")
         return SerialTransport(conn, baudrate=int(kw.get("baudrate", 115200)))
-    raise LinkError(f"unknown connection string {conn!r}: use native, inproc, qemu, a device path, a pyserial URL, "
-                    "pty:PATH or can:INTERFACE:CHANNEL")
+    raise LinkError(
+        f"unknown connection string {conn!r}: use native, inproc, qemu, a device path, a pyserial URL, "
+        "pty:PATH or can:INTERFACE:CHANNEL"
+    )

@@ -156,8 +156,9 @@ def decode_frame(enc: bytes, *, accept_v1: bool = False) -> Message:
     crc = frame_crc(raw[:-4], cls.CRC_EXTRA)
     got = int.from_bytes(raw[-4:], "little")
     if crc != got:
-        raise DecodeError(f"{cls.NAME}: CRC 0x{got:08X} != 0x{crc:08X} (corrupt, or peer built from another schema)",
-                          "crc")
+        raise DecodeError(
+            f"{cls.NAME}: CRC 0x{got:08X} != 0x{crc:08X} (corrupt, or peer built from another schema)", "crc"
+        )
     return cls.decode(raw[1:-4])
 
 

@@ -42,16 +42,20 @@ class ProgressBar(Callback):
     def __init__(self, total: int | None, desc: str, *, enabled: bool = True, start: int = 0) -> None:
         from tqdm import tqdm
 
-        self.bar = tqdm(total=total, desc=desc, unit="trial", disable=not enabled, dynamic_ncols=True, leave=True,
-                        initial=start)
+        self.bar = tqdm(
+            total=total, desc=desc, unit="trial", disable=not enabled, dynamic_ncols=True, leave=True, initial=start
+        )
         self.n = self.succ = 0
 
     def on_trial(self, trainer: Trainer, record: dict[str, Any]) -> None:
         self.n += 1
         self.succ += int(bool(record.get("success")))
         self.bar.update(1)
-        self.bar.set_postfix(policy=record.get("policy"), success=f"{100 * self.succ / self.n:.0f}%",
-                             sim=f"{trainer.prog.sim_time_s:.0f}s")
+        self.bar.set_postfix(
+            policy=record.get("policy"),
+            success=f"{100 * self.succ / self.n:.0f}%",
+            sim=f"{trainer.prog.sim_time_s:.0f}s",
+        )
 
     def on_end(self, trainer: Trainer) -> None:
         self.bar.close()

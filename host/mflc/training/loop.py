@@ -78,12 +78,20 @@ class Callback:
 class Trainer:
     """Runs a design's experiment through a firmware and a rig."""
 
-    def __init__(self, design: Design, fw: FirmwareClient, *, rig: Rig | None = None,
-                 callbacks: Sequence[Callback] = (), max_trials: int | None = None) -> None:
+    def __init__(
+        self,
+        design: Design,
+        fw: FirmwareClient,
+        *,
+        rig: Rig | None = None,
+        callbacks: Sequence[Callback] = (),
+        max_trials: int | None = None,
+    ) -> None:
         self.design = design
         self.fw = fw
-        self.rig: Rig = rig if rig is not None else rig_factory(design.rig_kind).open(fw, design.rig_spec(),
-                                                                                  seed=design.seed)
+        self.rig: Rig = (
+            rig if rig is not None else rig_factory(design.rig_kind).open(fw, design.rig_spec(), seed=design.seed)
+        )
         self.callbacks = list(callbacks)
         self._tick_callbacks = [c for c in self.callbacks if c.wants_ticks]
         self.max_trials = max_trials
@@ -108,8 +116,10 @@ class Trainer:
             try:
                 self.fw.set_param("design", design)
             except FirmwareRefused as e:
-                raise ConfigError(f"{d.name}: the connected firmware does not run design "
-                                  f"{M.Design(int(design)).name} ({e.code}); build it with that design") from e
+                raise ConfigError(
+                    f"{d.name}: the connected firmware does not run design "
+                    f"{M.Design(int(design)).name} ({e.code}); build it with that design"
+                ) from e
         self.fw.set_params(params)
         log.info("%s: %d firmware parameters set", d.name, len(params))
         # a running firmware (a resume, a reconnect) keeps a table that is already the host's: configuration is
@@ -130,8 +140,9 @@ class Trainer:
                 version = max(version, st.active_version)
                 continue
             version = max(version, st.active_version + 1)
-            st = self.fw.push_table(spec.table_id, image, version=version, disc_hash=spec.disc_hash,
-                                    frac_bits=spec.frac_bits)
+            st = self.fw.push_table(
+                spec.table_id, image, version=version, disc_hash=spec.disc_hash, frac_bits=spec.frac_bits
+            )
             if st.state != M.TableState.READY:
                 raise MflcError(f"table {spec.table_id} transfer not accepted: {st}")
         self.prog.table_version = version + 1
@@ -167,16 +178,29 @@ class Trainer:
         rows = {int(s): image[s] for s in np.flatnonzero(np.any(image != dflt, axis=1))}
         cap = self.sparse_capacity()
         if cap is not None and len(rows) > cap:
-            raise TableFullError(f"{self.design.name}: table {tid} has {len(rows)} rows that differ from the default, "
-                                 f"the firmware's sparse slot holds {cap} records (firmware/app/app.h APP_SLOT_BYTES)")
+            raise TableFullError(
+                f"{self.design.name}: table {tid} has {len(rows)} rows that differ from the default, "
+                f"the firmware's sparse slot holds {cap} records (firmware/app/app.h APP_SLOT_BYTES)"
+            )
         st = self.fw.table_status(tid)
-        if only_if_different and st.active_version > 0 and st.active_crc32 == self._sparse_crc(image, set(rows),
-                                                                                                spec.n_actions):
+        if (
+            only_if_different
+            and st.active_version > 0
+            and st.active_crc32 == self._sparse_crc(image, set(rows), spec.n_actions)
+        ):
             self._records[tid] = set(rows)
             return max(version, st.active_version)
         version = max(version, st.active_version + 1)
-        st = self.fw.push_sparse_table(tid, rows, n_states=spec.n_states, n_actions=spec.n_actions, version=version,
-                                       disc_hash=spec.disc_hash, default_value=dflt, frac_bits=spec.frac_bits)
+        st = self.fw.push_sparse_table(
+            tid,
+            rows,
+            n_states=spec.n_states,
+            n_actions=spec.n_actions,
+            version=version,
+            disc_hash=spec.disc_hash,
+            default_value=dflt,
+            frac_bits=spec.frac_bits,
+        )
         if st.state != M.TableState.READY:
             raise MflcError(f"table {tid} transfer not accepted: {st}")
         self._records[tid] = set(rows)
@@ -192,17 +216,21 @@ class Trainer:
             return
         cap = self.sparse_capacity()
         if cap is not None and len(recs) >= cap:
-            raise TableFullError(f"{self.design.name}: sparse table {tid} is full ({len(recs)} records of {cap}) at "
-                                 f"trial {self.prog.trial}: state {s} needs a new record; the knowledge visits more "
-                                 "states than the firmware's slot holds (raise APP_SLOT_BYTES or coarsen the grid)")
+            raise TableFullError(
+                f"{self.design.name}: sparse table {tid} is full ({len(recs)} records of {cap}) at "
+                f"trial {self.prog.trial}: state {s} needs a new record; the knowledge visits more "
+                "states than the firmware's slot holds (raise APP_SLOT_BYTES or coarsen the grid)"
+            )
         recs.add(s)
         self._peak[tid] = max(self._peak[tid], len(recs))
 
     def table_fill(self) -> dict[str, dict[str, int | None]]:
         """Per sparse table: records in the firmware now, the most it held during the run, the capacity."""
         cap = self.sparse_capacity()
-        return {str(t): {"records": len(r), "peak_records": self._peak[t], "capacity": cap}
-                for t, r in self._records.items()}
+        return {
+            str(t): {"records": len(r), "peak_records": self._peak[t], "capacity": cap}
+            for t, r in self._records.items()
+        }
 
     def verify_tables(self) -> None:
         """Raises MflcError unless every table of the firmware holds exactly the host's knowledge (quantised):
@@ -213,12 +241,16 @@ class Trainer:
             if spec.sparse:
                 want = self._sparse_crc(image, self._records[spec.table_id], spec.n_actions)
                 if fw_crc != want:
-                    raise MflcError(f"sparse table {spec.table_id}: the firmware's content (CRC-32 0x{fw_crc:08X}) is "
-                                    f"not the host's knowledge (0x{want:08X}) at trial {self.prog.trial}")
+                    raise MflcError(
+                        f"sparse table {spec.table_id}: the firmware's content (CRC-32 0x{fw_crc:08X}) is "
+                        f"not the host's knowledge (0x{want:08X}) at trial {self.prog.trial}"
+                    )
                 continue
             if fw_crc != self.fw.image_crc(image):
-                raise MflcError(f"table {spec.table_id}: the firmware's content (CRC-32 0x{fw_crc:08X}) is not the "
-                                f"host's knowledge (0x{self.fw.image_crc(image):08X}) at trial {self.prog.trial}")
+                raise MflcError(
+                    f"table {spec.table_id}: the firmware's content (CRC-32 0x{fw_crc:08X}) is not the "
+                    f"host's knowledge (0x{self.fw.image_crc(image):08X}) at trial {self.prog.trial}"
+                )
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: Path) -> None:
@@ -300,20 +332,28 @@ class Trainer:
 
             def on_period(_tick: int, act: Any) -> None:
                 if act is not None:
-                    d.on_tick(Tick(act, [], rig.obs, getattr(rig, "last_event", None), rig.terminated),  # type: ignore[attr-defined]
-                              prog)
+                    d.on_tick(
+                        Tick(act, [], rig.obs, getattr(rig, "last_event", None), rig.terminated),  # type: ignore[attr-defined]
+                        prog,
+                    )
                 prog.sim_time_s += rig.dt_s
                 prog.ticks += 1
 
-            stats = rig.run_realtime(seconds, policy=POLICIES[plan.policy], epsilon=plan.epsilon,  # type: ignore[attr-defined]
-                                     seed=trial_seed(d.seed, k), callback=on_period)
+            stats = rig.run_realtime(
+                seconds,
+                policy=POLICIES[plan.policy],
+                epsilon=plan.epsilon,  # type: ignore[attr-defined]
+                seed=trial_seed(d.seed, k),
+                callback=on_period,
+            )
             fw.episode(EPISODE_END, k, plan.target, wait=False)
             ended = self._learn(rig.tick(apply=False).experiences, False)
             rec = d.end_trial(k, ended, plan, prog)
             if rec is not None:
-                rec["realtime"] = {key: stats.as_dict()[key] for key in ("sent", "answered", "jitter_median_ms",
-                                                                          "jitter_p99_ms", "age_median_ms",
-                                                                          "age_p99_ms")}
+                rec["realtime"] = {
+                    key: stats.as_dict()[key]
+                    for key in ("sent", "answered", "jitter_median_ms", "jitter_p99_ms", "age_median_ms", "age_p99_ms")
+                }
                 prog.trials.append(rec)
                 d.trial_finished(rec, prog)
                 for c in self.callbacks:
@@ -338,8 +378,9 @@ class Trainer:
             self.fw.set_params(dict(plan.params))  # idempotent: a value the firmware has changes nothing
         if reset:
             self.rig.reset(seed=d.reset_seed(k), options=plan.reset_options)
-        self.fw.set_mode(M.Mode.LOCKSTEP, POLICIES[plan.policy], epsilon=plan.epsilon, seed=trial_seed(d.seed, k),
-                         wait=False)
+        self.fw.set_mode(
+            M.Mode.LOCKSTEP, POLICIES[plan.policy], epsilon=plan.epsilon, seed=trial_seed(d.seed, k), wait=False
+        )
         if reset:
             self.fw.episode(EPISODE_START, k, plan.target, wait=wait)
         d.begin_trial(k, plan, self.prog)
@@ -420,4 +461,3 @@ class Trainer:
             if reset_needed and not d.restarts_each_trial:
                 prog.operator_resets += 1
             self._start_trial(k, plan, reset=restart, wait=False)
-
