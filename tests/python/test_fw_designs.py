@@ -407,22 +407,31 @@ def _clear_of_boundaries(v: float, ax: Axis, margin: float = 0.01) -> bool:
     return abs(rel - np.floor(rel) - 0.5) > margin
 
 
-def test_d3_seed_xy_states(fw):
-    """d3_state_dims = 2: the agents' states are the seed's {dX, dY} (forward, left) in the robot frame."""
-    import math
-
+def _d3_xy_greedy(fw, seed: int, **params: float):
+    """D3 with the seed's {dX, dY} states, random Q1 (121 x 15) and Q2 (81 x 15) pushed, a greedy episode
+    started on tick 0: (rng, q1, q2)."""
     fw.set_param("design", 4)
     fw.set_param("d3_state_dims", 2)
-    rng = np.random.default_rng(11)
+    for name, value in params.items():
+        fw.set_param(name, value)
+    rng = np.random.default_rng(seed)
     q1 = rng.integers(0, 4097, size=(121, 15)).astype(np.int16)
     q2 = rng.integers(0, 4097, size=(81, 15)).astype(np.int16)
     for tid, (t, ax) in enumerate(((q1, D3_G), (q2, D3_O))):
         st = fw.push_table(tid, t, version=1, disc_hash=disc_hash([ax, ax], [D3_ROT, D3_TR]))
         assert st.state == M.TableState.READY
-    tick = 0
-    step(fw, robot(tick, 5, 0.3, 1, -0.5, flags=0), M.ActRobotMsg)
+    step(fw, robot(0, 5, 0.3, 1, -0.5, flags=0), M.ActRobotMsg)
     fw.set_mode(M.Mode.LOCKSTEP, M.Policy.GREEDY)
     fw.episode(1, target=(3.0, 2.0))
+    return rng, q1, q2
+
+
+def test_d3_seed_xy_states(fw):
+    """d3_state_dims = 2: the agents' states are the seed's {dX, dY} (forward, left) in the robot frame."""
+    import math
+
+    rng, q1, q2 = _d3_xy_greedy(fw, 11)
+    tick = 0
     checked = 0
     prev = None
     for gd, gb, od, ob in rng.uniform((0.2, -3.1, 0.1, -3.1), (9.5, 3.1, 2.4, 3.1), size=(40, 4)):
@@ -453,19 +462,8 @@ def test_d3_obstacle_offset_keeps_the_direction_at_contact(fw):
     recognise does with recognition.obstacle_offset_m; at contact the state still says where the obstacle is."""
     import math
 
-    fw.set_param("design", 4)
-    fw.set_param("d3_state_dims", 2)
-    fw.set_param("d3_o_offset", 0.5)
-    rng = np.random.default_rng(12)
-    q1 = rng.integers(0, 4097, size=(121, 15)).astype(np.int16)
-    q2 = rng.integers(0, 4097, size=(81, 15)).astype(np.int16)
-    for tid, (t, ax) in enumerate(((q1, D3_G), (q2, D3_O))):
-        st = fw.push_table(tid, t, version=1, disc_hash=disc_hash([ax, ax], [D3_ROT, D3_TR]))
-        assert st.state == M.TableState.READY
+    rng, q1, q2 = _d3_xy_greedy(fw, 12, d3_o_offset=0.5)
     tick = 0
-    step(fw, robot(tick, 5, 0.3, 1, -0.5, flags=0), M.ActRobotMsg)
-    fw.set_mode(M.Mode.LOCKSTEP, M.Policy.GREEDY)
-    fw.episode(1, target=(3.0, 2.0))
     prev = None
     checked = 0
     seen = set()
