@@ -621,6 +621,15 @@ static void after_tick(app_t *a)
         t->link_overruns = (uint16_t)(overruns > 0xFFFFu ? 0xFFFFu : overruns);
         t->link_framing = (uint16_t)(framing > 0xFFFFu ? 0xFFFFu : framing);
         t->reset_cause = port_reset_cause();
+        if (CAN_ON(a)) {
+            port_can_status_t cs;
+            port_can_status(&cs);
+            t->can_state = cs.state;
+            t->can_tec = cs.tec;
+            t->can_rec = cs.rec;
+            t->can_bus_offs = (uint16_t)(cs.bus_offs > 0xFFFFu ? 0xFFFFu : cs.bus_offs);
+            t->can_lost = (uint16_t)(cs.lost > 0xFFFFu ? 0xFFFFu : cs.lost);
+        }
         app_send(a);
     }
 }

@@ -87,6 +87,28 @@ bool port_can_send(const port_can_frame_t *f);
 
 /* This firmware's node on the bus (1..7; the low 3 bits of every identifier it sends and accepts). */
 uint8_t port_can_node(void);
+
+/* Fault confinement state of the CAN controller (ISO 11898-1), the values of the schema's enum can_state. */
+enum port_can_state {
+    PORT_CAN_STATE_NONE = 0,    /* not a CAN link */
+    PORT_CAN_STATE_ACTIVE = 1,  /* error active (an SLCAN line, which has no controller, is always this) */
+    PORT_CAN_STATE_WARNING = 2, /* an error counter at 96 or above */
+    PORT_CAN_STATE_PASSIVE = 3, /* an error counter above 127 */
+    PORT_CAN_STATE_BUS_OFF = 4, /* the transmit error counter passed 255 */
+};
+
+/* The CAN link's health for TELEMETRY: the controller's state and error counters, bus-off entries and frames
+ * lost since boot (receive FIFO overruns, frames not sent in bus-off, SLCAN lines refused). All zero and state
+ * NONE when the link is not CAN. */
+typedef struct {
+    uint8_t state; /* enum port_can_state */
+    uint8_t tec;   /* transmit error counter */
+    uint8_t rec;   /* receive error counter (127 at most while error passive) */
+    uint32_t bus_offs;
+    uint32_t lost;
+} port_can_status_t;
+
+void port_can_status(port_can_status_t *s);
 /* The main loop is alive: called once per pass of app_run(). A port with a watchdog resets the processor
  * when the calls stop (the STM32F405: the main loop not run for 500 ms, or its independent watchdog). */
 void port_watchdog_feed(void);

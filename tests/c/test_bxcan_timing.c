@@ -1,7 +1,7 @@
 /* test_bxcan_timing.c - the bxCAN bit timing of the CAN image (firmware/port/stm32f405/bxcan_timing.c) for 8, 12,
  * 16 and 25 MHz crystals at 1 Mbit/s and 500 kbit/s, checked against RM0090's formula: bit rate =
  * PCLK1 / (BRP * (1 + BS1 + BS2)), sample point = (1 + BS1) / (1 + BS1 + BS2), with the register fields in range;
- * and no other valid timing has a sample point nearer 87.5%. */
+ * and no other valid timing has a sample point nearer 87.5%; and the fault confinement state read from CAN_ESR. */
 #include <stdio.h>
 
 #include "check.h"
@@ -84,5 +84,13 @@ int main(void)
     stm32_clock_plan_t p;
     CHECK_EQ(stm32_clock_plan(12500000u, &p), -1);
     CHECK_EQ(stm32_clock_plan(30000000u, &p), -1);
+    /* TELEMETRY.can_state from CAN_ESR: bus-off wins over passive over warning; counters and LEC do not count */
+    CHECK_EQ(bxcan_esr_state(0x00000000u), 1u); /* error active */
+    CHECK_EQ(bxcan_esr_state(0x5F5F0070u), 1u); /* TEC = REC = 95, LEC 7: still active */
+    CHECK_EQ(bxcan_esr_state(0x00600001u), 2u); /* TEC 96: EWGF */
+    CHECK_EQ(bxcan_esr_state(0x00800003u), 3u); /* TEC 128: EPVF with EWGF */
+    CHECK_EQ(bxcan_esr_state(0x80000003u), 3u); /* REC 128 */
+    CHECK_EQ(bxcan_esr_state(0x00FF0007u), 4u); /* bus-off */
+    CHECK_EQ(bxcan_esr_state(0x00000004u), 4u); /* BOFF alone (counters reset on recovery) */
     return CHECK_DONE();
 }

@@ -97,6 +97,7 @@ def test_stalled_main_loop_reboots_and_reports_where(app_with_gdb):
     _lockstep_ticks(fw, 3)
     fw._pump(0.2)
     assert fw.last_telemetry is not None and fw.last_telemetry.reset_cause == M.ResetCause.STALL
+    assert fw.last_telemetry.can_state == M.CanState.NONE  # the serial image has no CAN bus to report
 
 
 def test_fault_reboots_and_reports_its_pc(app_with_gdb):

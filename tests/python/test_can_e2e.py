@@ -135,6 +135,10 @@ def test_bad_frames_on_the_bus_are_dropped_counted_and_the_next_message_decodes(
         tel = fw.last_telemetry
         # the firmware's CAN receive errors, in telemetry: the four above and the expired reassembly
         assert tel is not None and tel.rx_errors == 5
+        # the bus's own health beside them: an SLCAN line has no controller (error active, counters 0), and the
+        # two lines the line codec refused are the frames lost on the way in
+        assert tel.can_state == M.CanState.ACTIVE
+        assert (tel.can_tec, tel.can_rec, tel.can_bus_offs, tel.can_lost) == (0, 0, 0, 2)
         # frames for another node are not for this firmware: ignored, not errors
         _raw(t, can_id(M.ParamGetMsg.ID, M.ParamGetMsg.PRIORITY, 2), get[1])
         assert fw.get_param("telemetry_ticks") == 1

@@ -35,7 +35,7 @@ static const mflc_msg_info_t k_info[] = {
     {NAME("PARAM_VALUE") 21u, 13u, 4u, 17u, 17u, 0u, 0u},
     {NAME("MODE") 22u, 255u, 2u, 10u, 10u, 0u, 0u},
     {NAME("EPISODE") 23u, 38u, 2u, 11u, 11u, 0u, 0u},
-    {NAME("TELEMETRY") 24u, 243u, 4u, 33u, 33u, 0u, 0u},
+    {NAME("TELEMETRY") 24u, 22u, 4u, 40u, 40u, 0u, 0u},
     {NAME("TEXT") 25u, 85u, 5u, 3u, 67u, 1u, 0u},
     {NAME("ACK") 26u, 28u, 2u, 8u, 8u, 0u, 0u},
     {NAME("EXP_REQUEST") 27u, 43u, 3u, 4u, 4u, 0u, 0u},
@@ -1115,7 +1115,7 @@ static int dec_episode(const uint8_t *buf, size_t len, mflc_episode_t *s)
 static int enc_telemetry(const mflc_telemetry_t *s, uint8_t *buf, size_t cap)
 {
     size_t p = 0;
-    if (cap < 33u) return -MFLC_ERROR_NOSPACE;
+    if (cap < 40u) return -MFLC_ERROR_NOSPACE;
     { uint32_t v = (uint32_t)s->tick;
       buf[p++] = (uint8_t)v;
       buf[p++] = (uint8_t)(v >> 8);
@@ -1159,6 +1159,15 @@ static int enc_telemetry(const mflc_telemetry_t *s, uint8_t *buf, size_t cap)
       buf[p++] = (uint8_t)v;
       buf[p++] = (uint8_t)(v >> 8); }
     buf[p++] = (uint8_t)s->reset_cause;
+    buf[p++] = (uint8_t)s->can_state;
+    buf[p++] = (uint8_t)s->can_tec;
+    buf[p++] = (uint8_t)s->can_rec;
+    { uint16_t v = (uint16_t)s->can_bus_offs;
+      buf[p++] = (uint8_t)v;
+      buf[p++] = (uint8_t)(v >> 8); }
+    { uint16_t v = (uint16_t)s->can_lost;
+      buf[p++] = (uint8_t)v;
+      buf[p++] = (uint8_t)(v >> 8); }
     return (int)p;
 }
 
@@ -1166,7 +1175,7 @@ static int enc_telemetry(const mflc_telemetry_t *s, uint8_t *buf, size_t cap)
 static int dec_telemetry(const uint8_t *buf, size_t len, mflc_telemetry_t *s)
 {
     size_t p = 0;
-    if (len != 33u) return -MFLC_ERROR_LENGTH;
+    if (len != 40u) return -MFLC_ERROR_LENGTH;
     s->tick = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->episode = (uint32_t)(uint32_t)((uint32_t)buf[p] | ((uint32_t)buf[p + 1] << 8) | ((uint32_t)buf[p + 2] << 16) | ((uint32_t)buf[p + 3] << 24)); p += 4;
     s->mode = (uint8_t)buf[p]; p += 1;
@@ -1180,6 +1189,11 @@ static int dec_telemetry(const uint8_t *buf, size_t len, mflc_telemetry_t *s)
     s->link_overruns = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
     s->link_framing = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
     s->reset_cause = (uint8_t)buf[p]; p += 1;
+    s->can_state = (uint8_t)buf[p]; p += 1;
+    s->can_tec = (uint8_t)buf[p]; p += 1;
+    s->can_rec = (uint8_t)buf[p]; p += 1;
+    s->can_bus_offs = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
+    s->can_lost = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
     (void)p;
     return 0;
 }
@@ -1711,6 +1725,11 @@ int mflc_msg_print(const mflc_msg_t *msg, char *out, size_t cap)
         if (appv(out, cap, &n, "link_overruns", (long long)s->link_overruns)) return -1;
         if (appv(out, cap, &n, "link_framing", (long long)s->link_framing)) return -1;
         if (appv(out, cap, &n, "reset_cause", (long long)s->reset_cause)) return -1;
+        if (appv(out, cap, &n, "can_state", (long long)s->can_state)) return -1;
+        if (appv(out, cap, &n, "can_tec", (long long)s->can_tec)) return -1;
+        if (appv(out, cap, &n, "can_rec", (long long)s->can_rec)) return -1;
+        if (appv(out, cap, &n, "can_bus_offs", (long long)s->can_bus_offs)) return -1;
+        if (appv(out, cap, &n, "can_lost", (long long)s->can_lost)) return -1;
         return (int)n;
     }
     case 25u: {
@@ -2185,6 +2204,16 @@ int mflc_msg_parse(const char *text, mflc_msg_t *msg)
         s->link_framing = (uint16_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "reset_cause"))) return -1;
         s->reset_cause = (uint8_t)strtoll(v, NULL, 10);
+        if (!(v = field_val(text, "can_state"))) return -1;
+        s->can_state = (uint8_t)strtoll(v, NULL, 10);
+        if (!(v = field_val(text, "can_tec"))) return -1;
+        s->can_tec = (uint8_t)strtoll(v, NULL, 10);
+        if (!(v = field_val(text, "can_rec"))) return -1;
+        s->can_rec = (uint8_t)strtoll(v, NULL, 10);
+        if (!(v = field_val(text, "can_bus_offs"))) return -1;
+        s->can_bus_offs = (uint16_t)strtoll(v, NULL, 10);
+        if (!(v = field_val(text, "can_lost"))) return -1;
+        s->can_lost = (uint16_t)strtoll(v, NULL, 10);
         return 0;
     }
     if (strncmp(text, "TEXT ", 5) == 0 || strcmp(text, "TEXT") == 0) {

@@ -17,7 +17,7 @@ extern "C" {
 #endif
 
 #define MFLC_PROTOCOL_VERSION 2u
-#define MFLC_SCHEMA_HASH 0x18708804u
+#define MFLC_SCHEMA_HASH 0x179B49F2u
 #define MFLC_MAX_PAYLOAD 520u
 #define MFLC_TABLE_CHUNK_SIZE 512u
 #define MFLC_TABLE_GRANULE 32u
@@ -29,6 +29,15 @@ extern "C" {
 enum mflc_board {
     MFLC_BOARD_POSIX = 1, /* native process (firmware/port/posix) */
     MFLC_BOARD_STM32F405 = 2, /* STM32F405 board or qemu-system-arm -M netduinoplus2 */
+};
+
+/* Fault confinement state of the firmware's CAN controller (ISO 11898-1; TELEMETRY.can_state; firmware/port/port.h port_can_status). */
+enum mflc_can_state {
+    MFLC_CAN_STATE_NONE = 0, /* the link is not a CAN bus (a serial image or port) */
+    MFLC_CAN_STATE_ACTIVE = 1, /* error active: both error counters below 96 (an SLCAN line, which has no controller, is always this) */
+    MFLC_CAN_STATE_WARNING = 2, /* error warning: an error counter at 96 or above */
+    MFLC_CAN_STATE_PASSIVE = 3, /* error passive: an error counter above 127 */
+    MFLC_CAN_STATE_BUS_OFF = 4, /* bus-off: the transmit error counter passed 255; the controller recovers after 128 x 11 recessive bits */
 };
 
 /* Why a D1 EXPERIENCE record was sent (raw field reason). */
@@ -524,6 +533,11 @@ typedef struct {
     uint16_t link_overruns; /* link bytes lost since boot: UART overrun or receive ring full */
     uint16_t link_framing; /* link bytes received with a UART framing or noise error since boot */
     uint8_t reset_cause; /* why the firmware last reset */
+    uint8_t can_state; /* the CAN controller's fault confinement state (NONE on a serial link) */
+    uint8_t can_tec; /* the CAN controller's transmit error counter (0 on SLCAN and serial) */
+    uint8_t can_rec; /* the CAN controller's receive error counter (0 on SLCAN and serial) */
+    uint16_t can_bus_offs; /* times the CAN controller entered bus-off since boot (saturates) */
+    uint16_t can_lost; /* CAN frames lost since boot: receive FIFO overruns, frames not sent in bus-off, SLCAN lines refused (saturates) */
 } mflc_telemetry_t;
 
 /* TEXT (both): A human-readable event (failsafe engaged/released, table swapped, errors). */

@@ -26,6 +26,11 @@ const mflc_slcan_t *slcan_link_state(void)
     return &g_slcan;
 }
 
+void slcan_link_status(port_can_status_t *s)
+{
+    *s = (port_can_status_t){.state = PORT_CAN_STATE_ACTIVE, .lost = g_slcan.malformed};
+}
+
 bool slcan_link_recv(port_can_frame_t *f)
 {
     if (!g_ready) {

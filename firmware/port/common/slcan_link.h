@@ -12,6 +12,10 @@
 /* The line's state and counters (for tests and diagnostics). */
 const mflc_slcan_t *slcan_link_state(void);
 
+/* port_can_status over SLCAN: error active with both counters 0 (there is no controller), the lines refused
+ * (malformed, too long, CAN FD) as lost. */
+void slcan_link_status(port_can_status_t *s);
+
 /* port_can_recv over SLCAN: reads the byte link, answers commands, returns the next frame. */
 bool slcan_link_recv(port_can_frame_t *f);
 

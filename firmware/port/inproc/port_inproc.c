@@ -117,6 +117,8 @@ bool port_can_send(const port_can_frame_t *f)
 
 uint8_t port_can_node(void) { return 1u; }
 
+void port_can_status(port_can_status_t *s) { *s = (port_can_status_t){0}; }
+
 void port_exit(int code) { exit(code); }
 
 /* A new instance, initialised as after reset; its first output is the leading frame delimiter app_run sends. */

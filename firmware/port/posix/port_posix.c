@@ -452,6 +452,19 @@ uint8_t port_can_node(void)
     return can_node;
 }
 
+void port_can_status(port_can_status_t *s)
+{
+    if (link_kind != PORT_LINK_CAN) {
+        *s = (port_can_status_t){0};
+    } else if (can_fd >= 0) {
+        /* SocketCAN: the interface's counters are the kernel's (`ip -details -statistics link show IFACE`);
+         * reading them needs netlink, so only the state is given here */
+        *s = (port_can_status_t){.state = PORT_CAN_STATE_ACTIVE};
+    } else {
+        slcan_link_status(s);
+    }
+}
+
 void port_link_errors(uint32_t *overruns, uint32_t *framing)
 {
     *overruns = 0; /* a byte stream without a UART: nothing is lost below the application */

@@ -9,7 +9,8 @@
  *   filter  bank 0, 32-bit mask: standard data frames whose node bits are this node, to FIFO 0;
  *   receive the FIFO 0 message-pending interrupt copies frames into a ring the main loop reads;
  *   send    the first empty mailbox, chronological priority (TXFP), so a transfer's segments leave in order;
- *   errors  automatic bus-off recovery (ABOM) and retransmission; TEC/REC/bus-off readable by bxcan_status().
+ *   errors  automatic bus-off recovery (ABOM) and retransmission; the status-change interrupt counts each entry
+ *           into bus-off; port_can_status() gives TEC, REC and the state (bxcan_esr_state()) for TELEMETRY.
  * Not runnable in QEMU (no bxCAN model): there mflc_fw_slcan.elf runs the same CAN layer over the USART.
  */
 #include "port.h"
@@ -68,7 +69,10 @@ const uint8_t port_link_wake_byte = 0x00u;
 #define RF0R_FMP0 0x3u
 #define RF0R_FOVR0 (1u << 4)
 #define RF0R_RFOM0 (1u << 5)
+#define MSR_ERRI (1u << 2)
 #define IER_FMPIE0 (1u << 1)
+#define IER_BOFIE (1u << 10)
+#define IER_ERRIE (1u << 15)
 #define ESR_BOFF (1u << 2)
 #define TIR_TXRQ (1u << 0)
 #define XIR_RTR (1u << 1)
@@ -77,6 +81,7 @@ const uint8_t port_link_wake_byte = 0x00u;
 
 #define RCC_APB1ENR_CAN1EN (1u << 25)
 #define CAN1_RX0_IRQN 20u
+#define CAN1_SCE_IRQN 22u
 
 #define BXCAN_POLLS 200000u /* bounded waits: a missing crystal or a bus without a peer never hangs the loop */
 #define RX_RING 32u         /* power of two */
@@ -84,7 +89,8 @@ const uint8_t port_link_wake_byte = 0x00u;
 static port_can_frame_t rx_ring[RX_RING];
 static volatile uint32_t rx_head, rx_tail, rx_overruns;
 static bool can_up;
-static uint32_t bus_off_seen;
+static uint32_t tx_lost;          /* frames not sent: bus-off, or no mailbox freed */
+static volatile uint32_t bus_offs; /* entries into bus-off (the status-change interrupt) */
 
 static void pin_af9(uint32_t port, uint32_t pin, bool pull_up)
 {
@@ -143,9 +149,11 @@ static bool bxcan_init(void)
     CAN_F0R2 = (7u << 21) | XIR_IDE | XIR_RTR;
     CAN_FA1R |= 1u;
     CAN_FMR &= ~FMR_FINIT;
-    CAN_IER = IER_FMPIE0;
+    CAN_IER = IER_FMPIE0 | IER_ERRIE | IER_BOFIE;
     NVIC_IPR_BYTE(CAN1_RX0_IRQN) = 0x40;
     NVIC_ISER(CAN1_RX0_IRQN / 32u) = 1u << (CAN1_RX0_IRQN % 32u);
+    NVIC_IPR_BYTE(CAN1_SCE_IRQN) = 0x40;
+    NVIC_ISER(CAN1_SCE_IRQN / 32u) = 1u << (CAN1_SCE_IRQN % 32u);
     CAN_MCR &= ~MCR_INRQ;
     return wait_msr(MSR_INAK, false);
 }
@@ -173,6 +181,16 @@ void CAN1_RX0_IRQHandler(void)
         rx_overruns++;
         CAN_RF0R = RF0R_FOVR0;
     }
+}
+
+/* Status change: with ERRIE and BOFIE set, ERRI rises when the controller enters bus-off (ABOM then brings it
+ * back after 128 x 11 recessive bits, so polling ESR could miss a short one). */
+void CAN1_SCE_IRQHandler(void)
+{
+    if (CAN_ESR & ESR_BOFF) {
+        bus_offs++;
+    }
+    CAN_MSR = MSR_ERRI; /* rc_w1 */
 }
 
 uint8_t port_link_kind(void)
@@ -204,7 +222,7 @@ bool port_can_send(const port_can_frame_t *f)
     for (uint32_t i = 0; i < BXCAN_POLLS; i++) {
         uint32_t tsr = CAN_TSR;
         if (CAN_ESR & ESR_BOFF) {
-            bus_off_seen++;
+            tx_lost++;
             return false; /* ABOM recovers after 128 x 11 recessive bits; this frame is lost */
         }
         for (unsigned m = 0; m < 3u; m++) {
@@ -223,6 +241,7 @@ bool port_can_send(const port_can_frame_t *f)
             }
         }
     }
+    tx_lost++;
     return false; /* no mailbox freed: nobody acknowledges on the bus */
 }
 
@@ -231,12 +250,16 @@ uint8_t port_can_node(void)
     return MFLC_CAN_NODE;
 }
 
-/* Error state of the controller: transmit and receive error counters, bus-off, frames lost (diagnostics). */
-void bxcan_status(uint8_t *tec, uint8_t *rec, bool *bus_off, uint32_t *lost)
+void port_can_status(port_can_status_t *s)
 {
+    if (!can_up) {
+        *s = (port_can_status_t){.state = PORT_CAN_STATE_BUS_OFF, .lost = tx_lost}; /* never joined the bus */
+        return;
+    }
     uint32_t esr = CAN_ESR;
-    *tec = (uint8_t)(esr >> 16);
-    *rec = (uint8_t)(esr >> 24);
-    *bus_off = (esr & ESR_BOFF) != 0u;
-    *lost = rx_overruns + bus_off_seen;
+    s->state = bxcan_esr_state(esr);
+    s->tec = (uint8_t)(esr >> 16);
+    s->rec = (uint8_t)(esr >> 24);
+    s->bus_offs = bus_offs;
+    s->lost = rx_overruns + tx_lost;
 }

@@ -58,3 +58,14 @@ int stm32_clock_plan(uint32_t hse_hz, stm32_clock_plan_t *out)
     out->pclk1_hz = out->sysclk_hz / 4u;
     return 0;
 }
+
+uint8_t bxcan_esr_state(uint32_t esr)
+{
+    if (esr & 0x4u) {
+        return 4u; /* BOFF */
+    }
+    if (esr & 0x2u) {
+        return 3u; /* EPVF */
+    }
+    return (esr & 0x1u) ? 2u : 1u; /* EWGF */
+}

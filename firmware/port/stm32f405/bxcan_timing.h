@@ -25,6 +25,10 @@ int bxcan_timing(uint32_t pclk_hz, uint32_t bitrate, uint16_t target_permille, b
 /* The CAN_BTR value of a timing (SILM = LBKM = 0). */
 uint32_t bxcan_btr(const bxcan_timing_t *t);
 
+/* The fault confinement state of a CAN_ESR value (RM0090 32.9.2: BOFF bit 2, EPVF bit 1, EWGF bit 0), as the
+ * values of port.h's enum port_can_state: 4 bus-off, 3 error passive, 2 error warning, else 1 error active. */
+uint8_t bxcan_esr_state(uint32_t esr);
+
 /* The PLL plan from a crystal of hse_hz (1 MHz steps, 4..26 MHz): VCO input 1 MHz (M = HSE / 1 MHz), VCO 336 MHz,
  * SYSCLK 168 MHz (P = 2), 48 MHz (Q = 7), APB1 = HCLK / 4 = 42 MHz (the bxCAN clock). */
 typedef struct {

@@ -28,3 +28,8 @@ uint8_t port_can_node(void)
 {
     return 1;
 }
+
+void port_can_status(port_can_status_t *s)
+{
+    *s = (port_can_status_t){0};
+}

@@ -32,3 +32,8 @@ uint8_t port_can_node(void)
 {
     return MFLC_CAN_NODE;
 }
+
+void port_can_status(port_can_status_t *s)
+{
+    slcan_link_status(s);
+}

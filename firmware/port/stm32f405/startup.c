@@ -22,7 +22,9 @@ __attribute__((used)) void fault_entry(uint32_t *frame, uint32_t exc_return); /*
 void SysTick_Handler(void);
 /* bxCAN FIFO 0 (bxcan.c, the CAN image); Default_Handler elsewhere (never enabled there) */
 void CAN1_RX0_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
+void CAN1_SCE_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
 #define CAN1_RX0_IRQN 20
+#define CAN1_SCE_IRQN 22
 
 #define NUM_IRQS 82 /* STM32F405: IRQ 0 (WWDG) .. 81 (FPU) */
 
@@ -57,6 +59,7 @@ __attribute__((section(".isr_vector"), used)) const struct vector_table vector_t
         [0 ... NUM_IRQS - 1] = Default_Handler,
         [MFLC_LINK_IRQN] = link_usart_isr,
         [CAN1_RX0_IRQN] = CAN1_RX0_IRQHandler,
+        [CAN1_SCE_IRQN] = CAN1_SCE_IRQHandler,
 #if MFLC_LINK_DMA
         [MFLC_LINK_DMA_RX_IRQN] = link_dma_rx_isr,
         [MFLC_LINK_DMA_TX_IRQN] = link_dma_tx_isr,

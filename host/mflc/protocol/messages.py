@@ -15,7 +15,7 @@ from typing import ClassVar, NamedTuple
 from mflc.errors import DecodeError, EncodeError
 
 PROTOCOL_VERSION = 2
-SCHEMA_HASH = 0x18708804
+SCHEMA_HASH = 0x179B49F2
 MAX_PAYLOAD = 520
 TABLE_CHUNK_SIZE = 512
 TABLE_GRANULE = 32
@@ -28,6 +28,15 @@ class Board(enum.IntEnum):
 
     POSIX = 1  # native process (firmware/port/posix)
     STM32F405 = 2  # STM32F405 board or qemu-system-arm -M netduinoplus2
+
+class CanState(enum.IntEnum):
+    """Fault confinement state of the firmware's CAN controller (ISO 11898-1; TELEMETRY.can_state; firmware/port/port.h port_can_status)."""
+
+    NONE = 0  # the link is not a CAN bus (a serial image or port)
+    ACTIVE = 1  # error active: both error counters below 96 (an SLCAN line, which has no controller, is always this)
+    WARNING = 2  # error warning: an error counter at 96 or above
+    PASSIVE = 3  # error passive: an error counter above 127
+    BUS_OFF = 4  # bus-off: the transmit error counter passed 255; the controller recovers after 128 x 11 recessive bits
 
 class D1Reason(enum.IntEnum):
     """Why a D1 EXPERIENCE record was sent (raw field reason)."""
@@ -1536,14 +1545,14 @@ class TelemetryMsg(Message):
 
     ID: ClassVar[int] = 24
     NAME: ClassVar[str] = "TELEMETRY"
-    CRC_EXTRA: ClassVar[int] = 243
+    CRC_EXTRA: ClassVar[int] = 22
     PRIORITY: ClassVar[int] = 4
-    FIXED_LEN: ClassVar[int] = 33
-    MAX_LEN: ClassVar[int] = 33
+    FIXED_LEN: ClassVar[int] = 40
+    MAX_LEN: ClassVar[int] = 40
     FROZEN: ClassVar[bool] = False
     DIR: ClassVar[str] = "fw->host"
     HAS_SEQ: ClassVar[bool] = False
-    _FMT: ClassVar[struct.Struct] = struct.Struct("<IIBBIIHHHIHHB")
+    _FMT: ClassVar[struct.Struct] = struct.Struct("<IIBBIIHHHIHHBBBBHH")
 
     tick: int = 0  # control tick counter
     episode: int = 0  # current episode
@@ -1558,10 +1567,15 @@ class TelemetryMsg(Message):
     link_overruns: int = 0  # link bytes lost since boot: UART overrun or receive ring full
     link_framing: int = 0  # link bytes received with a UART framing or noise error since boot
     reset_cause: int = 0  # why the firmware last reset
+    can_state: int = 0  # the CAN controller's fault confinement state (NONE on a serial link)
+    can_tec: int = 0  # the CAN controller's transmit error counter (0 on SLCAN and serial)
+    can_rec: int = 0  # the CAN controller's receive error counter (0 on SLCAN and serial)
+    can_bus_offs: int = 0  # times the CAN controller entered bus-off since boot (saturates)
+    can_lost: int = 0  # CAN frames lost since boot: receive FIFO overruns, frames not sent in bus-off, SLCAN lines refused (saturates)
 
     def encode(self) -> bytes:
         try:
-            out = self._FMT.pack(self.tick, self.episode, self.mode, self.section, self.table_version, self.table_crc32, self.overruns, self.failsafes, self.rx_errors, self.decisions, self.link_overruns, self.link_framing, self.reset_cause)
+            out = self._FMT.pack(self.tick, self.episode, self.mode, self.section, self.table_version, self.table_crc32, self.overruns, self.failsafes, self.rx_errors, self.decisions, self.link_overruns, self.link_framing, self.reset_cause, self.can_state, self.can_tec, self.can_rec, self.can_bus_offs, self.can_lost)
         except struct.error as e:
             raise EncodeError(f"TELEMETRY: {e}") from e
         return out
@@ -1569,9 +1583,9 @@ class TelemetryMsg(Message):
     @classmethod
     def decode(cls, payload: bytes) -> TelemetryMsg:
         if len(payload) != cls.FIXED_LEN:
-            raise DecodeError(f"TELEMETRY: payload of {len(payload)} B, expected 33", "length")
+            raise DecodeError(f"TELEMETRY: payload of {len(payload)} B, expected 40", "length")
         vals = cls._FMT.unpack_from(payload, 0)
-        return cls(tick=vals[0], episode=vals[1], mode=vals[2], section=vals[3], table_version=vals[4], table_crc32=vals[5], overruns=vals[6], failsafes=vals[7], rx_errors=vals[8], decisions=vals[9], link_overruns=vals[10], link_framing=vals[11], reset_cause=vals[12])
+        return cls(tick=vals[0], episode=vals[1], mode=vals[2], section=vals[3], table_version=vals[4], table_crc32=vals[5], overruns=vals[6], failsafes=vals[7], rx_errors=vals[8], decisions=vals[9], link_overruns=vals[10], link_framing=vals[11], reset_cause=vals[12], can_state=vals[13], can_tec=vals[14], can_rec=vals[15], can_bus_offs=vals[16], can_lost=vals[17])
 
 @dataclass
 class TextMsg(Message):

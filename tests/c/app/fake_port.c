@@ -72,6 +72,8 @@ void port_idle(void) {}
 uint8_t port_board(void) { return PORT_BOARD_POSIX; }
 uint8_t port_link_kind(void) { return PORT_LINK_SERIAL; }
 uint8_t port_can_node(void) { return 1; }
+port_can_status_t fake_can_status;
+void port_can_status(port_can_status_t *s) { *s = fake_can_status; }
 bool port_can_recv(port_can_frame_t *f)
 {
     (void)f;

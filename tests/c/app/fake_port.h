@@ -21,8 +21,11 @@ size_t fake_take(mflc_msg_t *msgs, uint8_t *v1, size_t cap);
 /* Empties the buffer. */
 void fake_clear(void);
 
-/* CAN frames the app sent through port_can_send() since the last fake_can_clear(). */
 #include "can.h"
+#include "port.h"
+/* What port_can_status() reports. */
+extern port_can_status_t fake_can_status;
+/* CAN frames the app sent through port_can_send() since the last fake_can_clear(). */
 extern mflc_can_frame_t fake_can_out[4096];
 extern size_t fake_can_out_len;
 void fake_can_clear(void);

@@ -533,6 +533,19 @@ static void test_can_link(void)
     cart(5, 0, 31000, 1000, 3);
     CHECK_EQ(replies(), 1);
     CHECK_EQ(A.tick, ticks + 1);
+    /* TELEMETRY carries the bus's health as the port reports it, the counts saturated to 16 bits */
+    fake_can_status = (port_can_status_t){.state = PORT_CAN_STATE_PASSIVE, .tec = 130, .rec = 7, .bus_offs = 70000u,
+                                          .lost = 3};
+    param_set(MFLC_PARAM_TELEMETRY_TICKS, 1, 4);
+    CHECK_EQ(replies(), 1);
+    cart(6, 0, 31000, 1000, 4);
+    CHECK_EQ(replies(), 2);
+    const mflc_msg_t *tm = reply(MFLC_MSG_TELEMETRY);
+    CHECK(tm != NULL && tm->u.telemetry.can_state == MFLC_CAN_STATE_PASSIVE && tm->u.telemetry.can_tec == 130 &&
+          tm->u.telemetry.can_rec == 7 && tm->u.telemetry.can_bus_offs == 0xFFFFu && tm->u.telemetry.can_lost == 3);
+    fake_can_status = (port_can_status_t){0};
+    param_set(MFLC_PARAM_TELEMETRY_TICKS, 0, 5);
+    CHECK_EQ(replies(), 1);
     /* free-running (real time) over CAN as on serial: what a tick sends before its actuator frame waits and
      * follows it, in its order */
     A.deferring = true;
