@@ -86,6 +86,7 @@ def cmd_cart(args: argparse.Namespace) -> dict:
                     float(bridge.obs[2]),
                     None if act is None else act.section,  # type: ignore[attr-defined]
                 ),
+                plant_clock=args.plant_clock,
             )  # ACT_CART
             summary["link"] = stats.as_dict()
         else:
@@ -183,6 +184,7 @@ def cmd_drone(args: argparse.Namespace) -> dict:
                     seed=args.seed,
                     callback=rt,
                     restore_mode=M.Mode.IDLE,
+                    plant_clock=args.plant_clock,
                 )
                 summary["link"] = rst.as_dict()
             pos = bridge._state_ned()[0]
@@ -219,6 +221,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     c.add_argument("--seconds", type=float, default=10.0, help="simulated seconds (default 10)")
     c.add_argument("--realtime", action="store_true", help="100 Hz wall clock, firmware in FREE_RUN")
+    c.add_argument(
+        "--plant-clock",
+        choices=("firmware", "wall"),
+        default="firmware",
+        help="with --realtime: the plant steps one 10 ms period per control tick the firmware runs (default) "
+        "or per 10 ms of wall-clock time",
+    )
     c.add_argument("--policy", choices=sorted(POLICIES), default="greedy")
     c.add_argument("--epsilon", type=float, default=0.0, help="exploration probability of --policy epsilon")
     c.add_argument("--seed", type=int, default=1, help="firmware PRNG seed")
@@ -251,6 +260,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     d.add_argument("--seconds", type=float, default=30.0)
     d.add_argument("--realtime", action="store_true", help="100 Hz wall clock with the built-in vehicle")
+    d.add_argument(
+        "--plant-clock",
+        choices=("firmware", "wall"),
+        default="firmware",
+        help="with --realtime: the plant steps one 10 ms period per control tick the firmware runs (default) "
+        "or per 10 ms of wall-clock time",
+    )
     d.add_argument("--goal", type=float, nargs=2, default=(6.0, 4.0), metavar=("X", "Y"), help="goal [m], NED x, y")
     d.add_argument("--start", type=float, nargs=2, default=(0.0, 0.0), metavar=("X", "Y"), help="start [m] (built-in)")
     d.add_argument("--policy", choices=sorted(POLICIES), default="greedy")

@@ -19,10 +19,11 @@ Two ways to run (docs/HIL.md):
   answers a repeated one from the frame it kept and never runs a tick twice; late copies are discarded).
   As fast as both sides go, and deterministic: same seeds, same trajectory, on a clean or a noisy line.
 - **Real time** (:meth:`run_realtime`): the firmware in FREE_RUN mode ticks on its own 100 Hz timer with
-  the latest sensor frame; the bridge sends sensor frames at 100 Hz of wall-clock time (sleeping to an
-  absolute deadline minus ``spin_s``, then spinning) in step with the firmware's tick (``sync_age_s``),
-  applies the latest actuator command, and measures the jitter of the actuator frames' arrival
-  (:class:`RealtimeStats`).
+  the latest sensor frame it has. By default the plant's time is the firmware's (``plant_clock="firmware"``):
+  each actuator frame the firmware sends steps the plant one 10 ms period and the next sensor frame goes out
+  at once. With ``plant_clock="wall"`` the bridge sends sensor frames at 100 Hz of wall-clock time (sleeping
+  to an absolute deadline minus ``spin_s``, then spinning) in step with the firmware's tick (``sync_age_s``)
+  and applies the latest command. Either way it measures the actuator frames' arrival (:class:`RealtimeStats`).
 
 Either way the bridge sends HEARTBEAT every ``heartbeat_every`` ticks (sensor frames do not count as host
 traffic for the firmware's failsafe; keep ``heartbeat_every`` below ``failsafe_ticks / 2``).
@@ -106,7 +107,7 @@ class RealtimeStats:
     sent: int  # sensor frames sent
     received: int  # actuator frames received
     answered: int  # distinct sensor ticks echoed by an actuator frame
-    repeated: int  # actuator frames echoing a tick already answered (firmware ticked twice on one frame)
+    repeated: int  # actuator frames echoing a tick already answered: a control tick on a reading already used
     unanswered: int  # sensor ticks no actuator frame echoed (firmware timer slower than ours)
     interval_mean_ms: float
     jitter_median_ms: float
@@ -118,6 +119,9 @@ class RealtimeStats:
     age_p99_ms: float
     experiences: int
     texts: list[str] = field(default_factory=list)
+    plant_clock: str = "wall"  # what advanced the plant: "firmware" (one period per control tick) or "wall"
+    periods: int = 0  # plant periods stepped
+    wall_periods: int = 0  # of them, stepped on the wall clock (plant_clock "firmware": no control tick for 100 ms)
 
     def as_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -235,6 +239,7 @@ class _Bridge:
         restore_mode: M.Mode = M.Mode.LOCKSTEP,
         callback: Callable[[int, M.Message | None], None] | None = None,
         sync_age_s: float | None = 0.005,
+        plant_clock: str = "firmware",
     ) -> RealtimeStats:
         """Real-time HIL for ``seconds``: the firmware in FREE_RUN on its own 100 Hz timer, sensor frames at
         100 Hz of wall-clock time, the latest actuator command applied each period. Puts the firmware in
@@ -246,7 +251,20 @@ class _Bridge:
         rig's next period, so a reading is never a whole period older than the model's latency). The first
         answer sets the phase; later answers trim it by at most 1 ms per period (the two clocks drift). ``None``:
         the rig keeps its own free phase (a reading is then 0-10 ms older, depending on where the two clocks
-        happen to lie)."""
+        happen to lie).
+
+        ``plant_clock``: what advances the plant. ``"firmware"`` (the default): one 10 ms period per control tick
+        the firmware runs, that is per actuator frame it sends, and the next sensor frame goes out at once; the
+        plant's time is the firmware's timer, as a physical plant's time is a board's crystal time. The QEMU image's
+        clock is not a crystal: under host load its virtual clock stalls and jumps, and the firmware then runs one
+        tick for two periods (counted as an overrun); on the wall clock the plant would run those 20 ms on one
+        command, an error no board makes. ``"wall"``: one period per 10 ms of wall-clock time (the deadlines above,
+        ``sync_age_s``), the latest command applied; the figure of how well the two clocks agree. Either way the
+        firmware free-runs: a sensor frame that reaches it after its tick is used one tick late (``repeated``). When
+        no actuator frame comes for 100 ms (a cut link, a stopped firmware), the plant runs on the wall clock with
+        the last command until frames come again (``wall_periods``), as a physical plant would."""
+        if plant_clock not in ("firmware", "wall"):
+            raise ConfigError(f"plant_clock must be 'firmware' or 'wall', not {plant_clock!r}")
         fw = self.fw
         self._sync()
         fw.set_mode(M.Mode.FREE_RUN, policy, epsilon=epsilon, seed=seed)
@@ -262,6 +280,7 @@ class _Bridge:
         start_tick = self.tick_no
         new_age: float | None = None  # the age of the latest newly answered frame, for the phase lock
         locked = False
+        queue: deque[M.Message] = deque()  # actuator frames not yet applied (plant_clock "firmware")
 
         def collect() -> None:
             nonlocal received, repeated, n_exp, last_tick, latest, new_age
@@ -273,6 +292,7 @@ class _Bridge:
                 received += 1
                 arrivals.append(now)
                 latest = m
+                queue.append(m)
                 self._rt_arrived(m)
                 t = m.tick  # type: ignore[attr-defined]
                 if t == last_tick:
@@ -283,9 +303,43 @@ class _Bridge:
                     if t in sent_at and now >= sent_at[t]:
                         new_age = now - sent_at[t]
 
+        def send_next(period_done: bool = True) -> None:
+            msg = self._rt_sensor_msg(self.tick_no)
+            self._heartbeat_if_due()
+            sent_at[self.tick_no & 0xFFFF] = time.perf_counter()
+            fw.send(msg)
+            if callback is not None and period_done:
+                callback(self.tick_no, latest)
+            self.tick_no += 1
+            self.ticks_run += 1
+
+        periods = wall_periods = 0
+        hold_s = 0.1  # plant_clock "firmware": this long without an actuator frame, the plant runs on the wall clock
         t0 = time.perf_counter() + 0.005
         try:
-            for k in range(n):
+            if plant_clock == "firmware":
+                send_next(period_done=False)  # the reading the first control tick uses
+                last_step = time.perf_counter()
+                while periods < n:
+                    if not queue:
+                        fw.pump(0.002)
+                        collect()
+                    if queue:
+                        while queue and periods < n:
+                            self._rt_apply(queue.popleft())
+                            periods += 1
+                            send_next()
+                        last_step = time.perf_counter()
+                    elif time.perf_counter() - last_step > hold_s:
+                        # no control tick for hold_s: a cut link or a stopped firmware. The plant does not wait
+                        # for it: a period per 10 ms of wall-clock time on the last command until frames come
+                        self._rt_apply(latest)
+                        periods += 1
+                        wall_periods += 1
+                        send_next()
+                        last_step += TICK_S
+                n_sent = periods + 1
+            for k in range(n if plant_clock == "wall" else 0):
                 if sync_age_s is not None and new_age is not None:
                     err = new_age - sync_age_s
                     t0 += err if not locked else max(-0.001, min(0.001, 0.3 * err))
@@ -301,15 +355,10 @@ class _Bridge:
                 now = time.perf_counter()
                 send_late.append(now - deadline)
                 self._rt_apply(latest)
-                msg = self._rt_sensor_msg(self.tick_no)
-                self._heartbeat_if_due()
-                wire = self.tick_no & 0xFFFF
-                sent_at[wire] = time.perf_counter()
-                fw.send(msg)
-                if callback is not None:
-                    callback(self.tick_no, latest)
-                self.tick_no += 1
-                self.ticks_run += 1
+                periods += 1
+                send_next()
+            if plant_clock == "wall":
+                n_sent = n
             end = time.perf_counter() + 0.03  # the answer to the last frame
             while time.perf_counter() < end:
                 fw.pump(max(0.0, end - time.perf_counter()))
@@ -327,14 +376,14 @@ class _Bridge:
         ages = [
             (first_answer[t] - sent_at[t]) * 1e3 for t in first_answer if t in sent_at and first_answer[t] >= sent_at[t]
         ]
-        answered = sum(1 for k in range(n) if ((start_tick + k) & 0xFFFF) in first_answer)
+        answered = sum(1 for k in range(n_sent) if ((start_tick + k) & 0xFFFF) in first_answer)
         return RealtimeStats(
-            seconds=n * TICK_S,
-            sent=n,
+            seconds=periods * TICK_S,
+            sent=n_sent,
             received=received,
             answered=answered,
             repeated=repeated,
-            unanswered=n - answered,
+            unanswered=n_sent - answered,
             interval_mean_ms=float(iv.mean()) if iv.size else math.nan,
             jitter_median_ms=_pct(jit, 50),
             jitter_p99_ms=_pct(jit, 99),
@@ -345,6 +394,9 @@ class _Bridge:
             age_p99_ms=_pct(ages, 99),
             experiences=n_exp,
             texts=texts,
+            plant_clock=plant_clock,
+            periods=periods,
+            wall_periods=wall_periods if plant_clock == "firmware" else periods,
         )
 
 

@@ -391,7 +391,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
         tr = Trainer(design, fw)
         tr.configure_firmware()
         t0 = time.perf_counter()
-        prog = tr.run_realtime(a.realtime) if a.realtime else tr.run()
+        prog = tr.run_realtime(a.realtime, plant_clock=a.plant_clock) if a.realtime else tr.run()
         s = design.summarise(prog, time.perf_counter() - t0, a.firmware)
         if hasattr(tr.rig, "tracking_summary"):
             s["tracking"] = tr.rig.tracking_summary()
@@ -585,6 +585,13 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         metavar="SECONDS",
         help="run each trial in real time for SECONDS: the firmware free-runs at 100 Hz on its own clock",
+    )
+    e.add_argument(
+        "--plant-clock",
+        choices=("firmware", "wall"),
+        default="firmware",
+        help="with --realtime, what advances the plant: one 10 ms period per control tick the firmware runs "
+        "(default: the plant's time is the board's, as with a crystal) or per 10 ms of wall-clock time",
     )
     e.add_argument("--out", help="also write results.json and trials.json into this directory")
     e.add_argument("--firmware", default="native")

@@ -25,6 +25,7 @@ from hil_sim.bridge import CartBridge, DroneBridge, RobotBridge, enu_from_ned, n
 from hil_sim.plants.cart_pendulum import CartPendulum, wrap_angle
 from hil_sim.plants.robot import FieldMap, MobileRobot, Obstacle
 from hil_sim.sensors import SensorModel
+from mflc.errors import ConfigError
 from mflc.link.client import FirmwareRefused, open_firmware
 from mflc.protocol import messages as M
 
@@ -206,9 +207,16 @@ def test_realtime_reports_jitter_and_lockstep_resumes(native_fw):
     native_fw.set_mode(M.Mode.LOCKSTEP, M.Policy.GREEDY, seed=1)
     b.run_lockstep(10)
     st = b.run_realtime(2.0)
-    print(f"\nreal time 2 s: {st.as_dict()}")
-    assert st.sent == 200 and st.received > 0 and st.answered > 0
+    print(f"\nreal time 2 s, the plant on the firmware's clock: {st.as_dict()}")
+    # one plant period per control tick the firmware ran, each answered by the next reading (plus the first one)
+    assert st.plant_clock == "firmware" and st.periods == 200 and st.sent == 201
+    assert st.received >= st.periods and st.answered > 0
     assert all(math.isfinite(v) for v in (st.jitter_median_ms, st.jitter_p99_ms, st.interval_mean_ms))
+    # on the wall clock: a period per 10 ms, whatever the firmware did
+    st = b.run_realtime(1.0, plant_clock="wall")
+    assert st.plant_clock == "wall" and st.periods == st.sent == 100 and st.received > 0
+    with pytest.raises(ConfigError, match="plant_clock"):
+        b.run_realtime(0.1, plant_clock="sitl")
     # back in lockstep with no stale frames in the way
     t0 = b.tick_no
     r = b.step()
@@ -404,7 +412,7 @@ def test_drone_realtime_against_a_sitl_over_udp(native_fw):
         b.set_mode_offboard()
         st = b.run_realtime(2.0, policy=M.Policy.ROULETTE, seed=3)
         print(f"\ndrone over MAVLink, real time: {st.as_dict()}")
-        assert st.received > 0 and b.setpoints_sent == st.sent
+        assert st.received > 0 and b.setpoints_sent == st.periods > 0
         pose = v.pose()
         assert pose.mode == "OFFBOARD" and pose.armed
         assert pose.altitude_m == pytest.approx(1.0, abs=0.3)  # the bridge's altitude hold
@@ -422,7 +430,7 @@ def test_cli_cart_realtime(capsys):
     _native()
     assert main(["cart", "--firmware", "native", "--seconds", "0.5", "--realtime", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["mode"] == "realtime" and out["link"]["sent"] == 50 and out["link"]["received"] > 0
+    assert out["mode"] == "realtime" and out["link"]["periods"] == 50 and out["link"]["received"] > 0
 
 
 def test_cli_drone_lockstep(capsys, native_fw):

@@ -125,3 +125,35 @@ def test_qemu_image_learns_the_same_tables_bit_for_bit(tmp_path: Path) -> None:
     ta = json.loads((tmp_path / "nat" / "trials.json").read_text())
     tb = json.loads((tmp_path / "qemu" / "trials.json").read_text())
     assert [t["final_x_m"] for t in ta] == [t["final_x_m"] for t in tb]
+
+
+# encoder-like noise of the real-time evaluation (docs/ASSUMPTIONS.md, "D2 lean": sensors while learning)
+NOISE = ["sensors.noise_std=[0.0005, 0.005, 0.001, 0.01]"]
+
+
+@pytest.mark.qemu
+def test_learned_knowledge_in_real_time_on_the_qemu_image(chapter3_2: tuple[dict, Path], tmp_path: Path) -> None:
+    """Real operation as the seed's real machine: the knowledge learned above on the STM32F405 image free-running at
+    100 Hz on its own clock, encoder noise and the model's tick of latency, the plant on the firmware's clock
+    (`run_realtime(plant_clock="firmware")`, docs/HIL.md): every target within 0.1 m, nearly every reading used in
+    the tick it was meant for."""
+    need(build_dir("stm32") / "mflc_fw.elf", "STM32F405 image")
+    _, trained = chapter3_2
+    out = tmp_path / "rt"
+    r = subprocess.run([sys.executable, "-m", "mflc.cli", "eval", EXP, "--knowledge", str(trained / "knowledge.npz"),
+                        "--firmware", "qemu", "--trials", "1", "--realtime", "5", "--out", str(out),
+                        *sum((["--set", s] for s in NOISE), [])],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((out / "results.json").read_text())
+    trials = json.loads((out / "trials.json").read_text())
+    print("\nreal time on the QEMU image, noise and latency on, the plant on the firmware's clock:")
+    for t, tr in zip(res["targets"], trials, strict=True):
+        rt = tr["realtime"]
+        print(f"  x_T {t['x_T']:+.1f}: final x {t['final_x_m']:+.3f} m (error {t['final_error_m']:.3f} m), "
+              f"{rt['periods']} periods ({rt['wall_periods']} on the wall clock), {rt['answered']}/{rt['sent']} readings used, {rt['repeated']} ticks on a "
+              f"reading already used, reading used {rt['age_median_ms']:.1f} ms after sending (p99 "
+              f"{rt['age_p99_ms']:.1f})")
+        assert rt["plant_clock"] == "firmware" and rt["periods"] == 500, rt
+        assert t["final_error_m"] <= 0.1, t
+        assert rt["answered"] >= 0.9 * rt["sent"], rt

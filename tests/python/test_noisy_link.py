@@ -323,7 +323,7 @@ def test_a_link_cut_in_real_time_puts_the_firmware_in_safe_output_and_it_recover
             if periods[0] == 100:  # 1 s into the run
                 marks["start"], marks["end"] = fw.t.cut(2.0)
 
-        b.run_realtime(4.0, callback=cb)
+        st = b.run_realtime(4.0, callback=cb)
         acts = [(when, m) for when, m in fw.t.tapped if isinstance(m, M.ActCartMsg)]
     finally:
         fw.close()
@@ -334,6 +334,8 @@ def test_a_link_cut_in_real_time_puts_the_firmware_in_safe_output_and_it_recover
     assert before and all(not (m.flags & 1) for m in before[-50:])
     assert during and all(m.flags & 1 for m in during), "not in safe output during the cut"
     assert after and all(not (m.flags & 1) for m in after[-50:]), "did not recover after the cut"
+    # the plant on the firmware's clock did not wait for the cut link: it ran on the wall clock through the cut
+    assert st.plant_clock == "firmware" and st.periods == 400 and 100 <= st.wall_periods < 250, st
 
 
 def test_training_through_a_noisy_line_and_a_cut_learns_the_clean_table(native: str, tmp_path) -> None:

@@ -315,11 +315,12 @@ class Trainer:
         if self._records:
             self.prog.extra["sparse_fill"] = self.table_fill()
 
-    def run_realtime(self, seconds: float) -> Progress:
+    def run_realtime(self, seconds: float, *, plant_clock: str = "firmware") -> Progress:
         """Runs the schedule in real time instead of lockstep: per trial the firmware free-runs on its own 100 Hz
-        clock for ``seconds`` (FREE_RUN) while the rig sends sensor frames at 100 Hz of wall-clock time and applies
-        the latest command, as a real rig would (``rig.run_realtime``). No learning: the knowledge is used as it
-        is (an evaluation, ``Design.for_evaluation``); each trial's record carries the real-time figures."""
+        clock for ``seconds`` (FREE_RUN) while the rig answers with sensor frames and applies its latest command,
+        as a real rig would (``rig.run_realtime``; ``plant_clock`` "firmware": the plant steps one period per
+        control tick the firmware runs, "wall": per 10 ms of wall-clock time). No learning: the knowledge is used
+        as it is (an evaluation, ``Design.for_evaluation``); each trial's record carries the real-time figures."""
         d, fw, rig, prog = self.design, self.fw, self.rig, self.prog
         if not d.realtime_capable or not hasattr(rig, "run_realtime"):
             raise ConfigError(f"{d.name}: design {d.key} on a {d.rig_kind} rig cannot be judged in real time yet")
@@ -345,6 +346,7 @@ class Trainer:
                 epsilon=plan.epsilon,  # type: ignore[attr-defined]
                 seed=trial_seed(d.seed, k),
                 callback=on_period,
+                plant_clock=plant_clock,
             )
             fw.episode(EPISODE_END, k, plan.target, wait=False)
             ended = self._learn(rig.tick(apply=False).experiences, False)
@@ -352,7 +354,18 @@ class Trainer:
             if rec is not None:
                 rec["realtime"] = {
                     key: stats.as_dict()[key]
-                    for key in ("sent", "answered", "jitter_median_ms", "jitter_p99_ms", "age_median_ms", "age_p99_ms")
+                    for key in (
+                        "plant_clock",
+                        "periods",
+                        "wall_periods",
+                        "sent",
+                        "answered",
+                        "repeated",
+                        "jitter_median_ms",
+                        "jitter_p99_ms",
+                        "age_median_ms",
+                        "age_p99_ms",
+                    )
                 }
                 prog.trials.append(rec)
                 d.trial_finished(rec, prog)
