@@ -363,6 +363,29 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     return 0
 
 
+def _add_mavlink_options(p: argparse.ArgumentParser) -> None:
+    """The --mavlink options of `mflc train` and `mflc eval` (docs/GCS.md)."""
+    g = p.add_argument_group("MAVLink ground-station monitoring (docs/GCS.md)")
+    g.add_argument(
+        "--mavlink",
+        action="append",
+        default=[],
+        metavar="URL",
+        help="publish the run as a MAVLink 2 system on this pymavlink connection (repeatable): "
+        "udpout:127.0.0.1:14550 (QGroundControl), udpin:0.0.0.0:14551, tcpin:0.0.0.0:5760, "
+        "/dev/ttyUSB0",
+    )
+    g.add_argument("--mavlink-sysid", type=int, help="MAVLink system id (default: the lowest one free on this machine)")
+    g.add_argument("--mavlink-compid", type=int, help="MAVLink component id (default 1; 191 beside a MAVLink vehicle)")
+    g.add_argument(
+        "--mavlink-key",
+        metavar="KEY",
+        help="MAVLink 2 signing: 64 hex digits, a passphrase (SHA-256, as MAVProxy's 'signing key'), or "
+        "@FILE; unsigned parameter writes and commands are then refused",
+    )
+    g.add_argument("--mavlink-tlog", metavar="PATH", help="write a telemetry log (.tlog) of the MAVLink traffic")
+
+
 def _sweep_command(a: argparse.Namespace) -> str:
     """The command line of a sweep, as the report quotes it."""
     words = ["mflc", "sweep", *a.experiments, "--seeds", a.seeds]
@@ -386,9 +409,12 @@ def cmd_eval(a: argparse.Namespace) -> int:
         if not hasattr(design, "use_map"):
             raise ConfigError(f"{design.name}: --map-seed needs a design on a map (D3)")
         design.use_map({"generate": {"seed": a.map_seed}})
+    monitor = mavlink_monitor(a)
+    if monitor is not None:
+        print(f"MAVLink: system {monitor.sysid} component {monitor.compid} on {', '.join(a.mavlink)}", file=sys.stderr)
     fw, old_affinity = _open_link(a.firmware, "none" if a.realtime else "auto")
     try:
-        tr = Trainer(design, fw)
+        tr = Trainer(design, fw, callbacks=[monitor] if monitor is not None else [])
         tr.configure_firmware()
         t0 = time.perf_counter()
         prog = tr.run_realtime(a.realtime, plant_clock=a.plant_clock) if a.realtime else tr.run()
@@ -402,6 +428,8 @@ def cmd_eval(a: argparse.Namespace) -> int:
             (out / "results.json").write_text(json.dumps(s, indent=2))
     finally:
         fw.close()
+        if monitor is not None:
+            monitor.close()
         if old_affinity is not None:
             os.sched_setaffinity(0, old_affinity)
     print(json.dumps({k: v for k, v in s.items() if k in design.eval_keys}, indent=2))
@@ -530,25 +558,7 @@ def main(argv: list[str] | None = None) -> int:
         metavar="KEY=VALUE",
         help="override a key of the experiment file (TOML value), e.g. schedule.trials_per_target=20",
     )
-    g = t.add_argument_group("MAVLink ground-station monitoring (docs/GCS.md)")
-    g.add_argument(
-        "--mavlink",
-        action="append",
-        default=[],
-        metavar="URL",
-        help="publish the run as a MAVLink 2 system on this pymavlink connection (repeatable): "
-        "udpout:127.0.0.1:14550 (QGroundControl), udpin:0.0.0.0:14551, tcpin:0.0.0.0:5760, "
-        "/dev/ttyUSB0",
-    )
-    g.add_argument("--mavlink-sysid", type=int, help="MAVLink system id (default: the lowest one free on this machine)")
-    g.add_argument("--mavlink-compid", type=int, help="MAVLink component id (default 1; 191 beside a MAVLink vehicle)")
-    g.add_argument(
-        "--mavlink-key",
-        metavar="KEY",
-        help="MAVLink 2 signing: 64 hex digits, a passphrase (SHA-256, as MAVProxy's 'signing key'), or "
-        "@FILE; unsigned parameter writes and commands are then refused",
-    )
-    g.add_argument("--mavlink-tlog", metavar="PATH", help="write a telemetry log (.tlog) of the MAVLink traffic")
+    _add_mavlink_options(t)
     t.set_defaults(func=cmd_train)
 
     sw = sub.add_parser("sweep", help="train experiments over many seeds on Ray: the robustness table")
@@ -602,6 +612,7 @@ def main(argv: list[str] | None = None) -> int:
         metavar="N",
         help="D3: evaluate on the map generated from seed N (hil_sim.maps) instead of the file's map",
     )
+    _add_mavlink_options(e)
     e.set_defaults(func=cmd_eval)
 
     i = sub.add_parser("info", help="handshake with a firmware and print what it is")

@@ -272,6 +272,31 @@ def test_two_rigs_at_once_distinct_system_ids_moving_values(tmp_path: Path, nati
     assert hb_ids == set(trials)
 
 
+def test_an_evaluation_in_real_time_is_watched_from_a_ground_station(tmp_path: Path, native_fw: Path) -> None:
+    """`mflc eval --realtime ... --mavlink URL`: the knowledge run in real time is a MAVLink system too, its
+    trials counted, each trial's end a STATUSTEXT, the cart's position moving as LOCAL_POSITION_NED."""
+    _, run = train(tmp_path, "learned", [])
+    port = free_port()
+    gcs = Gcs(port)
+    try:
+        r = subprocess.run([sys.executable, "-m", "mflc.cli", "eval", EXP, "--knowledge", str(run / "knowledge.npz"),
+                            "--firmware", "native", "--trials", "1", "--realtime", "1.5",
+                            *(x for o in SHORT for x in ("--set", o)), "--mavlink", f"udpout:127.0.0.1:{port}"],
+                           capture_output=True, text=True, timeout=300)
+        time.sleep(0.3)
+    finally:
+        gcs.close()
+    assert r.returncode == 0, r.stderr[-3000:]
+    hb = [m for m in gcs.msgs if m.get_type() == "HEARTBEAT"]
+    assert hb and {m.get_srcSystem() for m in hb} == {hb[0].get_srcSystem()}
+    trials = [m.value for m in gcs.msgs if m.get_type() == "NAMED_VALUE_INT" and m.name == "trial"]
+    assert trials and max(trials) == 2, trials  # both targets' operations, counted as they ended
+    print("\nstation saw:", gcs.texts())
+    assert sum(t.startswith("trial ") and "greedy" in t for t in gcs.texts()) == 2, gcs.texts()  # each trial's end
+    xs = [m.x for m in gcs.msgs if m.get_type() == "LOCAL_POSITION_NED"]
+    assert len(xs) >= 5 and np.ptp(xs) > 0.1, xs
+
+
 @pytest.mark.parametrize("exp, sets", [
     ("d2_drone_obstacles", ["arena.targets=[[-6.0, 0.0]]", "schedule.episodes_per_target=6"]),
     ("d3_compound_robot", ["schedule.goal_episodes=2", "schedule.obstacle_episodes=2", "schedule.eval_tours=1"]),

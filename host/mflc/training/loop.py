@@ -321,9 +321,27 @@ class Trainer:
         as a real rig would (``rig.run_realtime``; ``plant_clock`` "firmware": the plant steps one period per
         control tick the firmware runs, "wall": per 10 ms of wall-clock time). No learning: the knowledge is used
         as it is (an evaluation, ``Design.for_evaluation``); each trial's record carries the real-time figures."""
-        d, fw, rig, prog = self.design, self.fw, self.rig, self.prog
+        d, rig = self.design, self.rig
         if not d.realtime_capable or not hasattr(rig, "run_realtime"):
             raise ConfigError(f"{d.name}: design {d.key} on a {d.rig_kind} rig cannot be judged in real time yet")
+        for c in self.callbacks:
+            c.on_start(self)
+        try:
+            self._run_realtime(seconds, plant_clock)
+        except Stop:
+            pass
+        except BaseException as e:
+            for c in self.callbacks:
+                c.on_error(self, e)
+            raise
+        finally:
+            for c in self.callbacks:
+                c.on_end(self)
+        return self.prog
+
+    def _run_realtime(self, seconds: float, plant_clock: str) -> None:
+        d, fw, rig, prog = self.design, self.fw, self.rig, self.prog
+        tick_cbs = self._tick_callbacks
         n_total = self._n_total() or 0
         for k in range(prog.trial, n_total):
             if self._stop:
@@ -333,14 +351,14 @@ class Trainer:
 
             def on_period(_tick: int, act: Any) -> None:
                 if act is not None:
-                    d.on_tick(
-                        Tick(act, [], rig.obs, getattr(rig, "last_event", None), rig.terminated),  # type: ignore[attr-defined]
-                        prog,
-                    )
+                    t = Tick(act, [], rig.obs, getattr(rig, "last_event", None), rig.terminated)  # type: ignore[attr-defined]
+                    d.on_tick(t, prog)
+                    for c in tick_cbs:
+                        c.on_tick(self, t)
                 prog.sim_time_s += rig.dt_s
                 prog.ticks += 1
 
-            stats = rig.run_realtime(
+            stats = rig.run_realtime(  # type: ignore[attr-defined]
                 seconds,
                 policy=POLICIES[plan.policy],
                 epsilon=plan.epsilon,  # type: ignore[attr-defined]
@@ -372,9 +390,9 @@ class Trainer:
                 for c in self.callbacks:
                     c.on_trial(self, rec)
             prog.trial = k + 1
-        for c in self.callbacks:
-            c.on_end(self)
-        return prog
+            if k + 1 < n_total:
+                for c in self.callbacks:
+                    c.on_boundary(self)
 
     def _n_total(self) -> int | None:
         n = self.design.total_trials()
