@@ -490,9 +490,14 @@ q16_t app_safe_output(app_t *a, q16_t u, q16_t x, q16_t v, bool running, uint8_t
 static int configure(app_t *a)
 {
     q16_t vlim = P(a, MFLC_PARAM_V_LIMIT);
+    /* the design (re)builds its tables; app_table_init keeps those whose shape did not change. After a failed
+     * configure (a refused parameter's rollback) the count is the last good one's, so the rollback keeps every
+     * table the failed attempt did not rebuild (found by tests/fuzz/fuzz_app.c: a refused d1_dx_min put back the
+     * built-in table, version 0, under the host's learned one) */
+    if (a->configured) {
+        a->n_tables_before = a->n_tables;
+    }
     a->configured = false;
-    /* the design (re)builds its tables; app_table_init keeps those whose shape did not change */
-    a->n_tables_before = a->n_tables;
     if (!a->keep_tables) {
         a->n_tables = 0;
     }
@@ -666,7 +671,7 @@ static void run_tick(app_t *a)
             th = app_from_raw(a->sensor.u.hil_cart.theta, 10000);
         }
         if (failsafe_clear_guard(&a->fs, x, th) < 0) {
-            app_send_text(a, MFLC_SEVERITY_CRITICAL, APP_EVT_GUARD, "constraint guard kept: rig still beyond its limits");
+            app_send_text(a, MFLC_SEVERITY_CRITICAL, APP_EVT_GUARD, "constraint guard kept: rig beyond limits");
         }
     }
     bool running = a->configured && (a->mode == MFLC_MODE_LOCKSTEP || a->mode == MFLC_MODE_FREE_RUN);

@@ -445,6 +445,15 @@ static void test_tables_and_updates(void)
     param_set(MFLC_PARAM_D1_SWING_KP, 90 * 65536, s++);
     ts = query(s++);
     CHECK(ts != NULL && ts->active_version == 2);
+    /* a refused axis (d1_dx_min above d1_dx_max: no discretisation) is answered RANGE and loses nothing: the
+     * rollback keeps the host's table (found by the fuzzer: it used to put back the built-in table) */
+    uint16_t refused = s;
+    param_set(MFLC_PARAM_D1_DX_MIN, 41722, s++);
+    replies();
+    CHECK(reply(MFLC_MSG_ACK) != NULL && reply(MFLC_MSG_ACK)->u.ack.seq == refused &&
+          reply(MFLC_MSG_ACK)->u.ack.code == MFLC_ERROR_RANGE);
+    ts = query(s++);
+    CHECK(ts != NULL && ts->active_version == 2 && ts->active_crc32 == crc32_compute(img2, 2970));
     /* an axis does: the built-in table (version 0) of the new shape */
     param_set(MFLC_PARAM_D1_X_MIN, -2 * 65536, s++);
     ts = query(s++);
