@@ -32,6 +32,13 @@ def run(name: str, corpus: str, runs: int, seconds: int | None = None) -> list[d
             cmd.append(f"-max_total_time={seconds}")
         r = subprocess.run(cmd + [str(work)], capture_output=True, text=True)
         wall = time.perf_counter() - t0
+        if r.returncode != 0:  # keep what reproduces it: `build/fuzz/fuzz_NAME FILE` runs the one input again
+            keep = ROOT / "bench" / "results" / "fuzz-artifacts"
+            keep.mkdir(parents=True, exist_ok=True)
+            for f in Path(tmp).glob("*-*"):
+                if f.is_file():
+                    shutil.copy(f, keep / f"{name}-{f.name}")
+            print((r.stdout + r.stderr)[-3000:], f"\nfuzz {name}: crash inputs kept in {keep}", flush=True)
     log = r.stdout + r.stderr
     m = re.search(r"stat::number_of_executed_units:\s*(\d+)", log)
     execs = int(m.group(1)) if m else 0

@@ -161,7 +161,9 @@ static void check(void)
         const qtable_store_t *st = &A.store[t];
         qtable_identity_t id;
         qtable_identity(st, &id);
-        uint32_t shape = A.n_states[t] * 131u + A.n_actions[t] * 7u + A.disc_hash[t] + st->cfg.kind;
+        /* a new shape, discretisation or Q format (frac_bits) rebuilds the table: version 0 is right then */
+        uint32_t shape = A.n_states[t] * 131u + A.n_actions[t] * 7u + A.disc_hash[t] + st->cfg.kind * 31u +
+                         st->cfg.frac_bits * 1021u;
         if (shape == last_shape[t] && id.version < last_version[t]) fail("active table version went back");
         last_shape[t] = shape;
         last_version[t] = id.version;

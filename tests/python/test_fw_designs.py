@@ -92,9 +92,9 @@ def step(fw: FirmwareClient, msg: M.Message, reply: type[M.Message]) -> tuple[M.
 
 
 def end_episode(fw: FirmwareClient, command: int = 2) -> list[M.ExperienceMsg]:
-    fw.episode(command, wait=False)
-    fw.flush()
-    fw.wait_for(M.HeartbeatMsg, what="EPISODE")
+    # the reply to this EPISODE by its sequence id (the firmware sends the episode's records before it): any
+    # HEARTBEAT would do only on a quiet machine, where no earlier request was answered twice after a resend
+    fw.episode(command)
     return fw.drain(M.ExperienceMsg)
 
 
