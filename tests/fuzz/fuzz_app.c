@@ -171,6 +171,11 @@ static void check(void)
             fail("an active table is not the image its transfer declared");
         }
     }
+    /* a table that left the configuration (a design with fewer tables) is a new table when it comes back */
+    for (unsigned t = A.n_tables; t < APP_MAX_TABLES; t++) {
+        last_shape[t] = 0;
+        last_version[t] = 0;
+    }
 }
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size);
