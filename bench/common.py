@@ -171,7 +171,8 @@ def sensor_frames(design: str, n: int, seed: int = 7) -> list[M.Message]:
             frames.append(M.HilRobotMsg(tick=(k + 1) & 0xFFFF, x=rnd.randint(-5000, 5000), y=rnd.randint(-5000, 5000),
                                         heading=rnd.randint(-31000, 31000), goal_dist=rnd.randint(0, 9000),
                                         goal_bearing=rnd.randint(-31000, 31000), obst_dist=rnd.randint(0, 2000),
-                                        obst_bearing=rnd.randint(-31000, 31000), flags=1 if k % 5 == 0 else 0))
+                                        obst_bearing=rnd.randint(-31000, 31000), obst2_dist=rnd.randint(0, 3000),
+                                        obst2_bearing=rnd.randint(-31000, 31000), flags=1 if k % 5 == 0 else 0))
     return frames
 
 

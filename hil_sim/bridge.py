@@ -51,7 +51,7 @@ from mflc.rig import Tick
 from mflc.tracking import PoseFilter
 
 from .plants.cart_pendulum import CartPendulum, wrap_angle
-from .plants.robot import FieldMap, MobileRobot, bearing_to, distance_to, nearest_obstacle, nearest_obstacle_or_edge
+from .plants.robot import FieldMap, MobileRobot, bearing_to, distance_to, nearest_obstacles
 from .sensors import SensorModel
 from .tracker import ExternalTracker
 
@@ -596,9 +596,13 @@ class RobotBridge(_Bridge):
         tracker: ExternalTracker | None = None,
         pose_filter: PoseFilter | None = None,
         field_edges: bool = False,
+        obstacles: int = 1,
     ) -> None:
         super().__init__(fw, heartbeat_every, start_tick)
         self.field_edges = field_edges  # the field's edge counts as an obstacle in HIL_ROBOT's nearest obstacle
+        if obstacles not in (1, 2):
+            raise ConfigError(f"rig.sensing.obstacles: {obstacles!r}, must be 1 or 2 (HIL_ROBOT carries two)")
+        self.obstacles = obstacles  # 2: HIL_ROBOT also carries the second-nearest obstacle
         if sensors is not None and sensors.n_channels != 3:
             raise ConfigError("the robot sensor model needs 3 channels (x, y, heading)")
         if (tracker is None) != (pose_filter is None):
@@ -695,13 +699,11 @@ class RobotBridge(_Bridge):
         """The sensor frame for this tick, from the tracked pose."""
         seen = self.sensors.apply(self.tracked) if self.sensors is not None else self.tracked
         pose = (float(seen[0]), float(seen[1]), wrap_angle(float(seen[2])))
-        if self.field_edges:
-            ob = nearest_obstacle_or_edge(pose, self.plant.field, self.plant.params.body_radius_m)
-        else:
-            ob = nearest_obstacle(pose, self.plant.field, self.plant.params.body_radius_m)
+        seen_obs = nearest_obstacles(pose, self.plant.field, self.plant.params.body_radius_m, edges=self.field_edges)
         flags = (_ROBOT_DONE if self.command is None else 0) | (_ROBOT_COLLISION if self.collision else 0)
         # no obstacle (or one beyond the frame's range): as far as the frame can say
-        clearance = min(max(ob.clearance_m, 0.0), OBSTACLE_FAR_M)
+        near = [(min(max(o.clearance_m, 0.0), OBSTACLE_FAR_M), o.bearing_rad) for o in seen_obs[: self.obstacles]]
+        near += [(OBSTACLE_FAR_M, 0.0)] * (2 - len(near))
         return M.HilRobotMsg.from_si(
             self.tick_no & 0xFFFF,
             pose[0],
@@ -709,8 +711,10 @@ class RobotBridge(_Bridge):
             pose[2],
             distance_to(pose, self.goal),
             bearing_to(pose, self.goal),
-            clearance,
-            ob.bearing_rad,
+            near[0][0],
+            near[0][1],
+            near[1][0],
+            near[1][1],
             flags,
         )
 

@@ -31,7 +31,8 @@ Robot spec (``kind = "robot"``, chapter 4)::
                        # heading_std_rad, dropout_probability; absent: the plant's own noisy pose each tick
     filter  = {...}    # the host's Kalman filter (mflc.tracking.PoseFilterParams); needs tracker
     sensors = {...}    # optional latency/noise/quantisation on the pose sent (3 channels: x, y, heading)
-    sensing = {field_edges = false}   # true: HIL_ROBOT's nearest obstacle is the nearest of the obstacles and the field's edge
+    sensing = {field_edges = false,   # true: HIL_ROBOT's nearest obstacle is the nearest of the obstacles and the field's edge
+               obstacles = 1}         # 2: HIL_ROBOT also carries the second-nearest (otherwise "none": 30 m)
 
 Every random source (sensor noise, the tracker) is seeded from the rig's ``seed``.
 """
@@ -183,7 +184,7 @@ class RobotRigs:
             raise PlantConfigError("rig.filter: needs rig.tracker (the filter smooths the external tracker's frames)")
         goal = plant.field.goals[0]
         sensing = dict(spec.get("sensing", {}))
-        _check_keys(sensing, {"field_edges"}, "rig.sensing")
+        _check_keys(sensing, {"field_edges", "obstacles"}, "rig.sensing")
         return RobotBridge(
             plant,
             fw,
@@ -192,6 +193,7 @@ class RobotRigs:
             tracker=tracker,
             pose_filter=pose_filter,
             field_edges=bool(sensing.get("field_edges", False)),
+            obstacles=sensing.get("obstacles", 1),
         )
 
 

@@ -35,7 +35,7 @@ from mflc import designs  # noqa: E402
 from mflc.learning import d3 as L  # noqa: E402
 from hil_sim.maps import map_from_spec  # noqa: E402
 from hil_sim.plants.robot import (FieldMap, MobileRobot, bearing_to, distance_to, nearest_obstacle,  # noqa: E402
-                                  nearest_obstacle_or_edge)
+                                  nearest_obstacles)
 
 
 MERGED = False
@@ -50,14 +50,12 @@ def seeds_of(text: str) -> list[int]:
     return out
 
 
-def frame(robot: MobileRobot, goal: tuple[float, float]) -> tuple[float, float, float, float]:
+def frame(robot: MobileRobot, goal: tuple[float, float]) -> tuple[float, ...]:
+    """(goal distance, bearing, nearest clearance, bearing, second clearance, bearing) as HIL_ROBOT carries them."""
     pose = robot.observation()
-    ob = nearest_obstacle(pose, robot.field, robot.params.body_radius_m)
-    if WALLS:
-        ob = nearest_obstacle_or_edge(pose, robot.field, robot.params.body_radius_m)
-    clear, bear = ob.clearance_m, ob.bearing_rad
-    clear = min(max(clear, 0.0), 30.0)
-    return distance_to(pose, goal), bearing_to(pose, goal), clear, bear
+    obs = nearest_obstacles(pose, robot.field, robot.params.body_radius_m, edges=WALLS)
+    near = [(min(max(o.clearance_m, 0.0), 30.0), o.bearing_rad) for o in obs[:2]] + [(30.0, 0.0)] * 2
+    return distance_to(pose, goal), bearing_to(pose, goal), *near[0], *near[1]
 
 
 def episode(cfg, ref: L.Reference, robot: MobileRobot, goal, phase: str, learn: bool, stats: dict) -> None:
@@ -67,8 +65,9 @@ def episode(cfg, ref: L.Reference, robot: MobileRobot, goal, phase: str, learn: 
     decisions = 0
     collided_pending = False
     while True:
-        gd, gb, oc, ob = frame(robot, goal)
-        st = L.recognise(cfg, gd, gb, oc, ob)
+        gd, gb, oc, ob, oc2, ob2 = frame(robot, goal)
+        s2 = L.second_obstacle_state(cfg, oc2, ob2)
+        st = (*L.recognise(cfg, gd, gb, oc, ob), -1 if s2 is None else s2)
         success = gd <= cfg.goal_radius_m
         if prev is not None:
             decisions += 1
@@ -96,7 +95,7 @@ def episode(cfg, ref: L.Reference, robot: MobileRobot, goal, phase: str, learn: 
             stats["collisions"] += 1
         if out or (hit and phase != "eval"):
             # terminal record: training ends on a collision (reward -1), leaving the field ends it too
-            gd2, gb2, oc2, ob2 = frame(robot, goal)
+            gd2, gb2, oc2, ob2, _, _ = frame(robot, goal)
             k = 1 if (phase == "obstacle" and MERGED) else src
             u = L.record_update(cfg, agent=k, goal_dist_prev_m=gd, goal_dist_m=gd2, obst_dist_m=oc2,
                                 raw_collision=hit, success=False, terminal=True,
@@ -180,7 +179,9 @@ def main(argv: list[str] | None = None) -> int:
     if a.tiebreak:
         from mflc.learning import policy as P
 
-        def decide(rows, agents, policy, epsilon, rng, roulette_floor=1):  # noqa: ANN001, ANN202
+        def decide(rows, agents, policy, epsilon, rng, roulette_floor=1, obstacle2_row=None):  # noqa: ANN001, ANN202
+            if obstacle2_row is not None and agents == 3:
+                rows = [rows[0], [min(int(a), int(b)) for a, b in zip(rows[1], obstacle2_row)]]
             ids = [n for n in range(len(rows)) if agents & (1 << n)]
             na = len(rows[ids[0]])
             key = [(min(int(rows[n][x]) for n in ids), sum(int(rows[n][x]) for n in ids)) for x in range(na)]

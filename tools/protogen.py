@@ -284,7 +284,8 @@ def gen_c_header(proto: dict, enums: dict, msgs: list[Message], shash: int) -> s
     w("/* All parameters, sorted by id. */")
     w("extern const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT];\n")
     w("/* Static facts about one message id. */")
-    w("typedef struct {\n#ifndef MFLC_CODEC_FIRMWARE\n    const char *name; /* not in firmware images: they never print it */\n#endif\n    uint8_t id;\n    uint8_t crc_extra; /* schema fingerprint mixed into the frame CRC */\n"
+    w("typedef struct {\n#ifndef MFLC_CODEC_FIRMWARE\n    const char *name; /* not in firmware images: they never print it */\n"
+      "    uint8_t id;       /* not in firmware images either: mflc_msg_info(id) finds the entry */\n#endif\n    uint8_t crc_extra; /* schema fingerprint mixed into the frame CRC */\n"
       "    uint8_t priority;  /* CAN priority class, 0 highest */\n    uint16_t min_len;  /* payload bytes without the variable tail */\n"
       "    uint16_t max_len;  /* payload bytes with a full variable tail */\n    uint8_t var_elem;  /* bytes per element of the variable tail (0: none) */\n"
       "    uint8_t frozen;    /* layout frozen in every protocol version (readable in v1 framing too) */\n} mflc_msg_info_t;\n")
@@ -336,12 +337,13 @@ def gen_c_source(proto: dict, enums: dict, msgs: list[Message]) -> str:
     w(f"/* {STAMP} */")
     w('#include "mflc_msgs.h"\n')
     w("#include <string.h>\n")
-    w("/* Firmware images (MFLC_CODEC_FIRMWARE) carry no message or parameter names: they never print them. */")
-    w("#ifdef MFLC_CODEC_FIRMWARE\n#define NAME(s)\n#else\n#define NAME(s) s,\n#endif\n")
+    w("/* Firmware images (MFLC_CODEC_FIRMWARE) carry no message or parameter names (they never print them), nor the")
+    w("   message's id in its info entry (mflc_msg_info(id) finds the entry by the id). */")
+    w("#ifdef MFLC_CODEC_FIRMWARE\n#define NAME(s)\n#define ID(v)\n#else\n#define NAME(s) s,\n#define ID(v) v,\n#endif\n")
     w("static const mflc_msg_info_t k_info[] = {")
     for m in msgs:
         v = m.var_field
-        w(f"    {{NAME(\"{m.name}\") {m.id}u, {crc_extra(m)}u, {m.priority}u, {m.fixed_len}u, {m.max_len}u, {v.size if v else 0}u, {int(m.frozen)}u}},")
+        w(f"    {{NAME(\"{m.name}\") ID({m.id}u) {crc_extra(m)}u, {m.priority}u, {m.fixed_len}u, {m.max_len}u, {v.size if v else 0}u, {int(m.frozen)}u}},")
     w("};\n")
     tcode = {"i32": "MFLC_PARAM_I32", "q16": "MFLC_PARAM_Q16", "u32": "MFLC_PARAM_U32"}
     w("const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT] = {")
@@ -350,10 +352,16 @@ def gen_c_source(proto: dict, enums: dict, msgs: list[Message]) -> str:
         w(f"    {{{q['id']}u, {tcode[q['type']]}, {int(q['idle_only'])}u, {mn}, {q['max']}, {q['default']}, NAME(\"{q['name']}\")}},")
     w("};\n")
     w("const mflc_msg_info_t *mflc_msg_info(uint8_t id)\n{")
-    w("    switch (id) {")
-    for i, m in enumerate(msgs):
-        w(f"    case {m.id}u: return &k_info[{i}];")
-    w("    default: return NULL;\n    }\n}\n")
+    ids = [m.id for m in msgs]
+    if ids == list(range(ids[0], ids[0] + len(ids))):
+        # contiguous ids (k_info is in id order): an index, not a switch (a 4-byte pointer table per id in flash)
+        lo = "id >= {0}u && ".format(ids[0]) if ids[0] > 0 else ""
+        w(f"    return {lo}id <= {ids[-1]}u ? &k_info[id - {ids[0]}u] : NULL;\n}}\n")
+    else:
+        w("    switch (id) {")
+        for i, m in enumerate(msgs):
+            w(f"    case {m.id}u: return &k_info[{i}];")
+        w("    default: return NULL;\n    }\n}\n")
     # MFLC_CODEC_FIRMWARE (set by the firmware images' build): only the encoders of what the firmware sends and
     # the decoders of what it receives; host-side users (tests, tools, fuzzing) build the whole codec.
     fw_sends = {m.name for m in msgs if m.dir in ("fw->host", "fw->sim", "both")}

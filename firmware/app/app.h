@@ -133,7 +133,7 @@ typedef struct {
     bool pending;                /* decide on the next running tick whatever the done flag */
     bool stopped;                /* EPISODE end: no new command until the next start */
     bool have_prev;
-    uint32_t prev_state[2];      /* state of each agent at the previous decision */
+    uint32_t prev_state[3];      /* goal, obstacle and second-obstacle state at the previous decision */
     uint16_t prev_action;
     uint8_t prev_source;         /* K of the executed action */
     int16_t prev_goal_mm, prev_obst_mm;

@@ -11,6 +11,11 @@
  * frame, forward = dist * cos(bearing), left = dist * sin(bearing), each on the same axis, s = i_fwd * n + i_left.
  * The obstacle's dist is its clearance plus d3_o_offset (0 by default; one grid step keeps the obstacle's direction
  * at contact, where the clearance vector would otherwise fall into the centre cell).
+ * The second-nearest obstacle of the frame (obst2_dist, obst2_bearing), when within the obstacle axis, is a second
+ * state of the same obstacle agent: its row enters the merge beside the agent's row at the nearest obstacle, so
+ * Q_All is the min over both (an action is as bad as it is near either) and the agent objects to an action that
+ * leaves one obstacle for the other; K is the obstacle agent whichever of its rows gave the min. Only the compound
+ * function (d3_agents 3) does this; in the training phases each agent decides on its own state alone. Learning is unchanged: the agent's state is the nearest obstacle's, and only it is updated.
  * A decision is taken on the first running tick after EPISODE start and on every tick whose HIL_ROBOT
  * flags bit0 (previous command done) is set: d3_merge (eq. 4.7-4.9) builds Q_All = min(Q1, Q2) and
  * K per action over the agents d3_agents names (bit n: table n; one agent alone in the training phases);
@@ -63,27 +68,36 @@ static void d3_reset(app_t *a)
     d->rot = d->travel = 0;
 }
 
-/* Agent states (table 0: goal, table 1: obstacle) of a HIL_ROBOT frame (d3_state_dims: README). */
-static void d3_states(const app_t *a, const mflc_hil_robot_t *in, uint32_t st[2])
+/* Agent states of a HIL_ROBOT frame (d3_state_dims: README): st[0] the goal agent's, st[1] the obstacle agent's
+ * (nearest obstacle), st[2] the obstacle agent's at the second-nearest obstacle, or D3_NO_STATE when that one is
+ * beyond the obstacle axis (its clearance plus d3_o_offset above d3_o_max). */
+#define D3_NO_STATE 0xFFFFFFFFu
+static void d3_states(const app_t *a, const mflc_hil_robot_t *in, uint32_t st[3])
 {
     const app_d3_t *d = &a->u.d3;
     /* d3_o_offset: the obstacle's clearance plus one grid step keeps its direction at contact (README) */
-    q16_t dist[2] = {app_from_raw(in->goal_dist, 1000), q16_add(app_from_raw(in->obst_dist, 1000), P(D3_O_OFFSET))};
-    q16_t bear[2] = {app_from_raw(in->goal_bearing, 10000), app_from_raw(in->obst_bearing, 10000)};
+    const int16_t raw_d[3] = {in->goal_dist, in->obst_dist, in->obst2_dist};
+    const int16_t raw_b[3] = {in->goal_bearing, in->obst_bearing, in->obst2_bearing};
     bool two = P(D3_STATE_DIMS) == 2;
-    for (unsigned t = 0; t < 2u; t++) {
+    for (unsigned t = 0; t < 3u; t++) {
+        const disc_axis_t *ax = &d->axes[t ? 1 : 0];
+        q16_t dist = app_from_raw(raw_d[t], 1000), bear = app_from_raw(raw_b[t], 10000);
+        if (t) {
+            dist = q16_add(dist, P(D3_O_OFFSET));
+        }
         int rc;
-        if (two) {
+        if (t == 2u && dist > ax->max) {
+            rc = -1;
+        } else if (two) {
             /* robot frame: forward = d cos(bearing), left = d sin(bearing) (bearing counter-clockwise) */
-            disc_axis_t sa[2] = {d->axes[t], d->axes[t]};
-            q16_t v[2] = {q16_mul(dist[t], q16_cos(bear[t])), q16_mul(dist[t], q16_sin(bear[t]))};
+            disc_axis_t sa[2] = {*ax, *ax};
+            q16_t v[2] = {q16_mul(dist, q16_cos(bear)), q16_mul(dist, q16_sin(bear))};
             rc = disc_state_index(sa, 2, v, &st[t]);
         } else {
-            bool left = t == 0 ? in->goal_bearing >= 0 : in->obst_bearing >= 0;
-            rc = disc_axis_index(&d->axes[t], left ? dist[t] : q16_neg(dist[t]), &st[t]);
+            rc = disc_axis_index(ax, raw_b[t] >= 0 ? dist : q16_neg(dist), &st[t]);
         }
         if (rc < 0) {
-            st[t] = 0;
+            st[t] = t == 2u ? D3_NO_STATE : 0u;
         }
     }
 }
@@ -114,6 +128,7 @@ static void d3_experience(app_t *a, const mflc_hil_robot_t *in, const uint32_t s
         [MFLC_RAW_D3_ROBOT_OBST_STATE_PREV] = (int16_t)d->prev_state[1],
         [MFLC_RAW_D3_ROBOT_GOAL_STATE] = (int16_t)st[0],
         [MFLC_RAW_D3_ROBOT_OBST_STATE] = (int16_t)st[1],
+        [MFLC_RAW_D3_ROBOT_OBST2_STATE_PREV] = (int16_t)d->prev_state[2], /* D3_NO_STATE: -1 */
     };
     uint8_t k = d->prev_source;
     app_send_experience(a, k, d->prev_state[k], d->prev_action, st[k], next_action, events, raw,
@@ -124,7 +139,7 @@ static void d3_end(app_t *a, uint8_t why)
 {
     app_d3_t *d = &a->u.d3;
     const mflc_hil_robot_t *in = &a->sensor.u.hil_robot;
-    uint32_t st[2];
+    uint32_t st[3];
     d3_states(a, in, st);
     d3_experience(a, in, st, 0xFFFFu, (uint8_t)(APP_EV_END | why));
     d->have_prev = false;
@@ -144,13 +159,13 @@ static void d3_tick(app_t *a, bool running)
     bool safe = failsafe_active(&a->fs);
     if (running && !safe && !d->stopped && (d->pending || (in->flags & MFLC_HIL_ROBOT_FLAGS_DONE)) && a->n_tables >= 2u) {
         d->pending = false;
-        uint32_t st[2];
+        uint32_t st[3];
         d3_states(a, in, st);
         uint32_t na = a->n_actions[0];
         /* the agents d3_agents merges (bit n: table n), in table order, so ties still go to the lower table */
         uint32_t mask = P(D3_AGENTS);
-        const int16_t *rows[2] = {NULL, NULL};
-        uint8_t ids[2] = {0, 0};
+        const int16_t *rows[3] = {NULL, NULL, NULL};
+        uint8_t ids[3] = {0, 0, 0};
         uint32_t n_agents = 0;
         bool ok = true;
         for (unsigned t = 0; t < 2u; t++) {
@@ -159,6 +174,13 @@ static void d3_tick(app_t *a, bool running)
                 ok = ok && rows[n_agents] != NULL;
                 ids[n_agents++] = (uint8_t)t;
             }
+        }
+        if (n_agents == 2u && st[2] != D3_NO_STATE) {
+            /* the compound function (not a training phase): the obstacle agent at the second obstacle too, one
+             * more row of the same agent after its first, so the merge's ties still go to the goal agent */
+            rows[n_agents] = qtable_row(&a->store[1], st[2]);
+            ok = ok && rows[n_agents] != NULL;
+            ids[n_agents++] = 1u;
         }
         int16_t q_all[QTABLE_MAX_ACTIONS];
         uint8_t k_of[QTABLE_MAX_ACTIONS];
@@ -184,6 +206,7 @@ static void d3_tick(app_t *a, bool running)
         d->have_prev = true;
         d->prev_state[0] = st[0];
         d->prev_state[1] = st[1];
+        d->prev_state[2] = n_agents == 3u ? st[2] : D3_NO_STATE; /* the row the merge used, if any */
         d->prev_action = (uint16_t)act;
         d->prev_source = (uint8_t)src;
         d->prev_goal_mm = in->goal_dist;

@@ -65,6 +65,7 @@ __all__ = [
     "KinectTracker",
     "ObstacleInfo",
     "nearest_obstacle_or_edge",
+    "nearest_obstacles",
     "SEED_ACTIONS",
     "SEED_ROTATIONS_RAD",
     "SEED_TRAVELS_M",
@@ -249,6 +250,35 @@ def nearest_obstacle_or_edge(
         if c < best.clearance_m:
             best = ObstacleInfo(c, wrap_angle(ang - float(pose[2])), dx, dy, -1 - i)
     return best
+
+
+def nearest_obstacles(
+    pose: Sequence[float] | np.ndarray, field_map: FieldMap, body_radius_m: float = 0.19, *, edges: bool = False
+) -> list[ObstacleInfo]:
+    """Every obstacle (and with ``edges`` the four field edges, as in :func:`nearest_obstacle_or_edge`) seen from
+    ``pose``, nearest first (ties in map order, the edges after the obstacles)."""
+    out = []
+    for i, o in enumerate(field_map.obstacles):
+        dx, dy = o.x_m - pose[0], o.y_m - pose[1]
+        out.append(
+            ObstacleInfo(
+                math.hypot(dx, dy) - o.r_m - body_radius_m, wrap_angle(math.atan2(dy, dx) - pose[2]), dx, dy, i
+            )
+        )
+    if edges:
+        x0, x1, y0, y1 = field_map.bounds_m
+        px, py = float(pose[0]), float(pose[1])
+        for i, (d, ang, dx, dy) in enumerate(
+            (
+                (px - x0, math.pi, x0 - px, 0.0),
+                (x1 - px, 0.0, x1 - px, 0.0),
+                (py - y0, -math.pi / 2, 0.0, y0 - py),
+                (y1 - py, math.pi / 2, 0.0, y1 - py),
+            )
+        ):
+            out.append(ObstacleInfo(d - body_radius_m, wrap_angle(ang - float(pose[2])), dx, dy, -1 - i))
+    out.sort(key=lambda o: o.clearance_m)  # stable: equal clearances keep map order
+    return out
 
 
 def _first_contact(px: float, py: float, dx: float, dy: float, cx: float, cy: float, rr: float) -> float | None:

@@ -80,7 +80,7 @@ def test_merge_and_selection_match_the_float_reference() -> None:
                         fw.episode(2, 0, (0.0, 0.0), wait=False)
                         e = next(x for x in rig.tick(apply=False).experiences if x.events & int(M.ExperienceEvents.END))
                         raw = M.D3RobotRaw.of(e.raw)
-                        states = (raw.goal_state_prev, raw.obst_state_prev)
+                        states = (raw.goal_state_prev, raw.obst_state_prev, raw.obst2_state_prev)
                         ref = L.Reference(d.cfg, d.q_goal, d.q_obst)
                         ref.start(seed, policy, eps, agents)
                         assert ref.decide_at(states) == (e.action, e.table_id), (agents, policy, eps, seed, states)
@@ -107,7 +107,7 @@ def test_learning_matches_the_float_reference_decision_for_decision() -> None:
     cfg = d.cfg
     ref = L.Reference(cfg)
     pending = None
-    decisions = sources = 0
+    decisions = sources = seconds = 0
     by_agent = [0, 0]
 
     def apply(p: tuple) -> None:
@@ -133,7 +133,8 @@ def test_learning_matches_the_float_reference_decision_for_decision() -> None:
         raw = M.D3RobotRaw.of(e.raw)
         # the record describes the decision taken before it: its states, action and source agent; that decision
         # saw the updates of every record up to the one before the previous
-        got = ref.decide_at((raw.goal_state_prev, raw.obst_state_prev))
+        got = ref.decide_at((raw.goal_state_prev, raw.obst_state_prev, raw.obst2_state_prev))
+        seconds += raw.obst2_state_prev >= 0
         assert got == (e.action, e.table_id), f"decision {decisions}: reference {got}, firmware {(e.action, e.table_id)}"
         decisions += 1
         by_agent[e.table_id] += 1
@@ -144,6 +145,7 @@ def test_learning_matches_the_float_reference_decision_for_decision() -> None:
     if pending is not None:
         apply(pending)
     assert decisions > 200 and min(by_agent) > 20, (decisions, by_agent)  # both agents decided, many times
+    assert seconds > 10, seconds  # and the compound function merged the obstacle agent at a second obstacle
     for n, t in enumerate(fw_tables):
         np.testing.assert_array_equal(t, quantise(ref.q[n], 12), err_msg=f"table {n}")
         np.testing.assert_array_equal(t, quantise(d.table(n), 12), err_msg=f"table {n} (the adapter's)")

@@ -306,10 +306,12 @@ D3_ROT = Axis(-1.0, 1.0, 0.5)
 D3_TR = Axis(0.1, 0.5, 0.2)
 
 
-def robot(tick: int, gd: float, gb: float, od: float, ob: float, flags: int = 1) -> M.HilRobotMsg:
+def robot(tick: int, gd: float, gb: float, od: float, ob: float, flags: int = 1, od2: float = 30.0,
+          ob2: float = 0.0) -> M.HilRobotMsg:
+    """A HIL_ROBOT frame; the second obstacle none (30 m) unless given."""
     return M.HilRobotMsg(tick=tick & 0xFFFF, x=0, y=0, heading=0, goal_dist=round(gd * 1e3),
                          goal_bearing=round(gb * 1e4), obst_dist=round(od * 1e3), obst_bearing=round(ob * 1e4),
-                         flags=flags)
+                         obst2_dist=round(od2 * 1e3), obst2_bearing=round(ob2 * 1e4), flags=flags)
 
 
 def d3_states(gd: float, gb: float, od: float, ob: float) -> tuple[int, int]:
@@ -487,3 +489,52 @@ def test_d3_obstacle_offset_keeps_the_direction_at_contact(fw):
         prev = (a, k, (sg, so))
         checked += 1
     assert checked >= 20 and len(seen) >= 4
+
+
+def test_d3_second_obstacle_joins_the_compound_merge_only(fw):
+    """HIL_ROBOT's second-nearest obstacle: within the obstacle axis (clearance + d3_o_offset <= d3_o_max) the
+    compound function merges the obstacle agent's row there too (Q_All = min(Q1, Q2 at both), K the obstacle
+    agent if either of its rows is the minimum) and reports that state in the next record (raw[11], -1: none);
+    beyond the axis, or in a training phase (one agent alone), it is ignored."""
+    import math
+
+    rng, q1, q2 = _d3_xy_greedy(fw, 13, d3_o_offset=0.5)
+
+    def xy_state(d: float, b: float, ax: Axis, n: int) -> int | None:
+        v = (d * math.cos(b), d * math.sin(b))
+        return ax.index(v[0]) * n + ax.index(v[1]) if all(_clear_of_boundaries(c, ax) for c in v) else None
+
+    tick = 0
+    prev = None
+    used = ignored = changed = 0
+    for agents in (3, 2):
+        fw.set_params({"d3_agents": agents})
+        for gd, gb, od, ob, od2, ob2 in rng.uniform((0.2, -3.1, 0.0, -3.1, 0.0, -3.1), (9.5, 3.1, 1.4, 3.1, 2.4, 3.1),
+                                                    size=(60, 6)):
+            gd, gb, od, ob, od2, ob2 = (round(v, 3 if i % 2 == 0 else 4) for i, v in enumerate((gd, gb, od, ob, od2, ob2)))
+            sg, so = xy_state(gd, gb, D3_G, 11), xy_state(od + 0.5, ob, D3_O, 9)
+            in_range = od2 + 0.5 <= 2.0 - 0.002
+            so2 = xy_state(od2 + 0.5, ob2, D3_O, 9) if in_range else -1
+            if sg is None or so is None or so2 is None or abs(od2 + 0.5 - 2.0) < 0.002:
+                continue
+            tick += 1
+            act, exps = step(fw, robot(tick, gd, gb, od, ob, od2=od2, ob2=ob2), M.ActRobotMsg)
+            rows = [q1[sg], q2[so]] if agents == 3 else [q2[so]]
+            merged = agents == 3 and so2 >= 0
+            if merged:
+                rows.append(q2[so2])
+            q_all = np.min(rows, axis=0)
+            a = int(np.argmax(q_all))
+            k = 1 if agents == 2 or min(int(r[a]) for r in rows[1:]) < int(q1[sg, a]) else 0
+            assert act.rotation == round(D3_ROT.value(a // 3) * 1e4) and act.travel == round(D3_TR.value(a % 3) * 1e3)
+            if merged:
+                used += 1
+                changed += a != int(np.argmax(np.minimum(q1[sg], q2[so])))
+            else:
+                ignored += 1
+            if prev is not None:
+                e = exps[0]
+                assert (e.table_id, e.state, e.action) == (prev[1], prev[2], prev[0])
+                assert e.raw[11] == prev[3]
+            prev = (a, k, (sg, so)[k], so2 if merged else -1)
+    assert used >= 15 and ignored >= 15 and changed >= 3, (used, ignored, changed)

@@ -4,41 +4,44 @@
 
 #include <string.h>
 
-/* Firmware images (MFLC_CODEC_FIRMWARE) carry no message or parameter names: they never print them. */
+/* Firmware images (MFLC_CODEC_FIRMWARE) carry no message or parameter names (they never print them), nor the
+   message's id in its info entry (mflc_msg_info(id) finds the entry by the id). */
 #ifdef MFLC_CODEC_FIRMWARE
 #define NAME(s)
+#define ID(v)
 #else
 #define NAME(s) s,
+#define ID(v) v,
 #endif
 
 static const mflc_msg_info_t k_info[] = {
-    {NAME("HELLO") 1u, 142u, 1u, 9u, 9u, 0u, 1u},
-    {NAME("HELLO_ACK") 2u, 71u, 1u, 22u, 22u, 0u, 1u},
-    {NAME("ERROR") 3u, 129u, 1u, 6u, 6u, 0u, 1u},
-    {NAME("HEARTBEAT") 4u, 5u, 2u, 8u, 8u, 0u, 0u},
-    {NAME("HIL_CART") 5u, 28u, 0u, 12u, 12u, 0u, 0u},
-    {NAME("HIL_DRONE") 6u, 95u, 0u, 22u, 22u, 0u, 0u},
-    {NAME("HIL_ROBOT") 7u, 207u, 0u, 19u, 19u, 0u, 0u},
-    {NAME("ACT_CART") 8u, 45u, 0u, 7u, 7u, 0u, 0u},
-    {NAME("ACT_DRONE") 9u, 85u, 0u, 12u, 12u, 0u, 0u},
-    {NAME("ACT_ROBOT") 10u, 66u, 0u, 8u, 8u, 0u, 0u},
-    {NAME("EXPERIENCE") 11u, 104u, 3u, 20u, 44u, 2u, 0u},
-    {NAME("TABLE_BEGIN") 12u, 28u, 6u, 33u, 33u, 0u, 0u},
-    {NAME("TABLE_CHUNK") 13u, 194u, 7u, 7u, 519u, 1u, 0u},
-    {NAME("TABLE_COMMIT") 14u, 2u, 6u, 3u, 3u, 0u, 0u},
-    {NAME("TABLE_STATUS") 15u, 68u, 5u, 27u, 59u, 1u, 0u},
-    {NAME("TABLE_QUERY") 16u, 245u, 5u, 3u, 3u, 0u, 0u},
-    {NAME("TABLE_READ") 17u, 152u, 6u, 9u, 9u, 0u, 0u},
-    {NAME("Q_UPDATE") 18u, 220u, 3u, 11u, 11u, 0u, 0u},
-    {NAME("PARAM_GET") 19u, 11u, 4u, 4u, 4u, 0u, 0u},
-    {NAME("PARAM_SET") 20u, 138u, 4u, 8u, 8u, 0u, 0u},
-    {NAME("PARAM_VALUE") 21u, 13u, 4u, 17u, 17u, 0u, 0u},
-    {NAME("MODE") 22u, 255u, 2u, 10u, 10u, 0u, 0u},
-    {NAME("EPISODE") 23u, 38u, 2u, 11u, 11u, 0u, 0u},
-    {NAME("TELEMETRY") 24u, 22u, 4u, 40u, 40u, 0u, 0u},
-    {NAME("TEXT") 25u, 85u, 5u, 3u, 67u, 1u, 0u},
-    {NAME("ACK") 26u, 28u, 2u, 8u, 8u, 0u, 0u},
-    {NAME("EXP_REQUEST") 27u, 43u, 3u, 4u, 4u, 0u, 0u},
+    {NAME("HELLO") ID(1u) 142u, 1u, 9u, 9u, 0u, 1u},
+    {NAME("HELLO_ACK") ID(2u) 71u, 1u, 22u, 22u, 0u, 1u},
+    {NAME("ERROR") ID(3u) 129u, 1u, 6u, 6u, 0u, 1u},
+    {NAME("HEARTBEAT") ID(4u) 5u, 2u, 8u, 8u, 0u, 0u},
+    {NAME("HIL_CART") ID(5u) 28u, 0u, 12u, 12u, 0u, 0u},
+    {NAME("HIL_DRONE") ID(6u) 95u, 0u, 22u, 22u, 0u, 0u},
+    {NAME("HIL_ROBOT") ID(7u) 116u, 0u, 23u, 23u, 0u, 0u},
+    {NAME("ACT_CART") ID(8u) 45u, 0u, 7u, 7u, 0u, 0u},
+    {NAME("ACT_DRONE") ID(9u) 85u, 0u, 12u, 12u, 0u, 0u},
+    {NAME("ACT_ROBOT") ID(10u) 66u, 0u, 8u, 8u, 0u, 0u},
+    {NAME("EXPERIENCE") ID(11u) 104u, 3u, 20u, 44u, 2u, 0u},
+    {NAME("TABLE_BEGIN") ID(12u) 28u, 6u, 33u, 33u, 0u, 0u},
+    {NAME("TABLE_CHUNK") ID(13u) 194u, 7u, 7u, 519u, 1u, 0u},
+    {NAME("TABLE_COMMIT") ID(14u) 2u, 6u, 3u, 3u, 0u, 0u},
+    {NAME("TABLE_STATUS") ID(15u) 68u, 5u, 27u, 59u, 1u, 0u},
+    {NAME("TABLE_QUERY") ID(16u) 245u, 5u, 3u, 3u, 0u, 0u},
+    {NAME("TABLE_READ") ID(17u) 152u, 6u, 9u, 9u, 0u, 0u},
+    {NAME("Q_UPDATE") ID(18u) 220u, 3u, 11u, 11u, 0u, 0u},
+    {NAME("PARAM_GET") ID(19u) 11u, 4u, 4u, 4u, 0u, 0u},
+    {NAME("PARAM_SET") ID(20u) 138u, 4u, 8u, 8u, 0u, 0u},
+    {NAME("PARAM_VALUE") ID(21u) 13u, 4u, 17u, 17u, 0u, 0u},
+    {NAME("MODE") ID(22u) 255u, 2u, 10u, 10u, 0u, 0u},
+    {NAME("EPISODE") ID(23u) 38u, 2u, 11u, 11u, 0u, 0u},
+    {NAME("TELEMETRY") ID(24u) 22u, 4u, 40u, 40u, 0u, 0u},
+    {NAME("TEXT") ID(25u) 85u, 5u, 3u, 67u, 1u, 0u},
+    {NAME("ACK") ID(26u) 28u, 2u, 8u, 8u, 0u, 0u},
+    {NAME("EXP_REQUEST") ID(27u) 43u, 3u, 4u, 4u, 0u, 0u},
 };
 
 const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT] = {
@@ -149,36 +152,7 @@ const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT] = {
 
 const mflc_msg_info_t *mflc_msg_info(uint8_t id)
 {
-    switch (id) {
-    case 1u: return &k_info[0];
-    case 2u: return &k_info[1];
-    case 3u: return &k_info[2];
-    case 4u: return &k_info[3];
-    case 5u: return &k_info[4];
-    case 6u: return &k_info[5];
-    case 7u: return &k_info[6];
-    case 8u: return &k_info[7];
-    case 9u: return &k_info[8];
-    case 10u: return &k_info[9];
-    case 11u: return &k_info[10];
-    case 12u: return &k_info[11];
-    case 13u: return &k_info[12];
-    case 14u: return &k_info[13];
-    case 15u: return &k_info[14];
-    case 16u: return &k_info[15];
-    case 17u: return &k_info[16];
-    case 18u: return &k_info[17];
-    case 19u: return &k_info[18];
-    case 20u: return &k_info[19];
-    case 21u: return &k_info[20];
-    case 22u: return &k_info[21];
-    case 23u: return &k_info[22];
-    case 24u: return &k_info[23];
-    case 25u: return &k_info[24];
-    case 26u: return &k_info[25];
-    case 27u: return &k_info[26];
-    default: return NULL;
-    }
+    return id >= 1u && id <= 27u ? &k_info[id - 1u] : NULL;
 }
 
 #ifndef MFLC_CODEC_FIRMWARE
@@ -417,7 +391,7 @@ static int dec_hil_drone(const uint8_t *buf, size_t len, mflc_hil_drone_t *s)
 static int enc_hil_robot(const mflc_hil_robot_t *s, uint8_t *buf, size_t cap)
 {
     size_t p = 0;
-    if (cap < 19u) return -MFLC_ERROR_NOSPACE;
+    if (cap < 23u) return -MFLC_ERROR_NOSPACE;
     { uint16_t v = (uint16_t)s->tick;
       buf[p++] = (uint8_t)v;
       buf[p++] = (uint8_t)(v >> 8); }
@@ -442,6 +416,12 @@ static int enc_hil_robot(const mflc_hil_robot_t *s, uint8_t *buf, size_t cap)
     { uint16_t v = (uint16_t)s->obst_bearing;
       buf[p++] = (uint8_t)v;
       buf[p++] = (uint8_t)(v >> 8); }
+    { uint16_t v = (uint16_t)s->obst2_dist;
+      buf[p++] = (uint8_t)v;
+      buf[p++] = (uint8_t)(v >> 8); }
+    { uint16_t v = (uint16_t)s->obst2_bearing;
+      buf[p++] = (uint8_t)v;
+      buf[p++] = (uint8_t)(v >> 8); }
     buf[p++] = (uint8_t)s->flags;
     { uint16_t v = (uint16_t)s->seq;
       buf[p++] = (uint8_t)v;
@@ -454,7 +434,7 @@ static int enc_hil_robot(const mflc_hil_robot_t *s, uint8_t *buf, size_t cap)
 static int dec_hil_robot(const uint8_t *buf, size_t len, mflc_hil_robot_t *s)
 {
     size_t p = 0;
-    if (len != 19u) return -MFLC_ERROR_LENGTH;
+    if (len != 23u) return -MFLC_ERROR_LENGTH;
     s->tick = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
     s->x = (int16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
     s->y = (int16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
@@ -463,6 +443,8 @@ static int dec_hil_robot(const uint8_t *buf, size_t len, mflc_hil_robot_t *s)
     s->goal_bearing = (int16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
     s->obst_dist = (int16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
     s->obst_bearing = (int16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
+    s->obst2_dist = (int16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
+    s->obst2_bearing = (int16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
     s->flags = (uint8_t)buf[p]; p += 1;
     s->seq = (uint16_t)(uint16_t)((uint16_t)buf[p] | ((uint16_t)buf[p + 1] << 8)); p += 2;
     (void)p;
@@ -1530,6 +1512,8 @@ int mflc_msg_print(const mflc_msg_t *msg, char *out, size_t cap)
         if (appv(out, cap, &n, "goal_bearing", (long long)s->goal_bearing)) return -1;
         if (appv(out, cap, &n, "obst_dist", (long long)s->obst_dist)) return -1;
         if (appv(out, cap, &n, "obst_bearing", (long long)s->obst_bearing)) return -1;
+        if (appv(out, cap, &n, "obst2_dist", (long long)s->obst2_dist)) return -1;
+        if (appv(out, cap, &n, "obst2_bearing", (long long)s->obst2_bearing)) return -1;
         if (appv(out, cap, &n, "flags", (long long)s->flags)) return -1;
         if (appv(out, cap, &n, "seq", (long long)s->seq)) return -1;
         return (int)n;
@@ -1909,6 +1893,10 @@ int mflc_msg_parse(const char *text, mflc_msg_t *msg)
         s->obst_dist = (int16_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "obst_bearing"))) return -1;
         s->obst_bearing = (int16_t)strtoll(v, NULL, 10);
+        if (!(v = field_val(text, "obst2_dist"))) return -1;
+        s->obst2_dist = (int16_t)strtoll(v, NULL, 10);
+        if (!(v = field_val(text, "obst2_bearing"))) return -1;
+        s->obst2_bearing = (int16_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "flags"))) return -1;
         s->flags = (uint8_t)strtoll(v, NULL, 10);
         if (!(v = field_val(text, "seq"))) return -1;

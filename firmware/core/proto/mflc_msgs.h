@@ -17,7 +17,7 @@ extern "C" {
 #endif
 
 #define MFLC_PROTOCOL_VERSION 2u
-#define MFLC_SCHEMA_HASH 0x179B49F2u
+#define MFLC_SCHEMA_HASH 0x16E74A1Cu
 #define MFLC_MAX_PAYLOAD 520u
 #define MFLC_TABLE_CHUNK_SIZE 512u
 #define MFLC_TABLE_GRANULE 32u
@@ -266,7 +266,8 @@ enum mflc_raw_d3_robot {
     MFLC_RAW_D3_ROBOT_OBST_STATE_PREV = 8, /* obstacle agent's state at the previous decision */
     MFLC_RAW_D3_ROBOT_GOAL_STATE = 9, /* goal agent's state now */
     MFLC_RAW_D3_ROBOT_OBST_STATE = 10, /* obstacle agent's state now */
-    MFLC_RAW_D3_ROBOT_COUNT = 11
+    MFLC_RAW_D3_ROBOT_OBST2_STATE_PREV = 11, /* obstacle agent's state at the second obstacle at the previous decision (-1: none in range, or a training phase) */
+    MFLC_RAW_D3_ROBOT_COUNT = 12
 };
 
 /* Message ids. */
@@ -352,7 +353,7 @@ typedef struct {
     uint16_t seq; /* sequence id of the last request sent before this frame (the tick runs only after it) */
 } mflc_hil_drone_t;
 
-/* HIL_ROBOT (sim->fw): Mobile robot for one tick (D3): tracked pose, and the goal and nearest obstacle relative to the robot. */
+/* HIL_ROBOT (sim->fw): Mobile robot for one tick (D3): tracked pose, and the goal and the two nearest obstacles relative to the robot. */
 typedef struct {
     uint16_t tick; /* tick number (wraps) */
     int16_t x; /* tracked x position [m, x0.001] */
@@ -362,6 +363,8 @@ typedef struct {
     int16_t goal_bearing; /* bearing of the goal from the heading [rad, x0.0001] */
     int16_t obst_dist; /* distance to the nearest obstacle surface [m, x0.001] */
     int16_t obst_bearing; /* bearing of the nearest obstacle [rad, x0.0001] */
+    int16_t obst2_dist; /* distance to the second-nearest obstacle surface (30 m or more: none); the obstacle agent's knowledge is applied to it too [m, x0.001] */
+    int16_t obst2_bearing; /* bearing of the second-nearest obstacle [rad, x0.0001] */
     uint8_t flags; /* bit0 command done (previous rotation/travel finished), bit1 collision */
     uint16_t seq; /* sequence id of the last request sent before this frame (the tick runs only after it) */
 } mflc_hil_robot_t;
@@ -720,8 +723,8 @@ extern const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT];
 typedef struct {
 #ifndef MFLC_CODEC_FIRMWARE
     const char *name; /* not in firmware images: they never print it */
+    uint8_t id;       /* not in firmware images either: mflc_msg_info(id) finds the entry */
 #endif
-    uint8_t id;
     uint8_t crc_extra; /* schema fingerprint mixed into the frame CRC */
     uint8_t priority;  /* CAN priority class, 0 highest */
     uint16_t min_len;  /* payload bytes without the variable tail */

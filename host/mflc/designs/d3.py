@@ -61,6 +61,7 @@ _SCHEMA: X.Schema = [
     ("recognition.state_dims", "state_dims", "int", lambda v: v in (1, 2), "must be 1 or 2"),
     ("recognition.obstacle_offset_m", "obstacle_offset_m", "num", lambda v: 0 <= v <= 2, "must be in [0, 2]"),
     ("recognition.field_edges", "field_edges", "bool", None, ""),
+    ("recognition.obstacles", "obstacles", "int", lambda v: v in (1, 2), "must be 1 or 2"),
     ("learning.alpha", "alpha", "num", lambda v: 0 < v <= 1, "must be in (0, 1]"),
     ("learning.initial_q_goal", "initial_q_goal", "num", _unit, "must be in [0, 1]"),
     ("learning.initial_q_obstacle", "initial_q_obstacle", "num", _unit, "must be in [0, 1]"),
@@ -175,8 +176,8 @@ class D3(Design):
     def rig_spec(self) -> dict[str, Any]:
         cfg = self.cfg
         spec: dict[str, Any] = {"plant": dict(cfg.plant_overrides), "map": dict(cfg.map)}
-        if cfg.field_edges:
-            spec["sensing"] = {"field_edges": True}
+        if cfg.field_edges or cfg.obstacles != 1:
+            spec["sensing"] = {"field_edges": cfg.field_edges, "obstacles": cfg.obstacles}
         if cfg.tracker:
             spec["tracker"] = dict(cfg.tracker)
             spec["filter"] = dict(cfg.filter)

@@ -84,6 +84,7 @@ class D3Config:
     mirror: bool = False
     obstacle_offset_m: float = 0.0
     field_edges: bool = False
+    obstacles: int = 1
     map: dict[str, Any] = field(default_factory=dict)
     tracker: dict[str, Any] = field(default_factory=dict)
     filter: dict[str, Any] = field(default_factory=dict)
@@ -130,6 +131,16 @@ def state_of(axis: Axis, dims: int, dist_m: float, bearing_rad: float) -> int:
     return axis.index(dist_m * math.cos(bearing_rad)) * axis.n + axis.index(dist_m * math.sin(bearing_rad))
 
 
+def second_obstacle_state(cfg: D3Config, obst2_dist_m: float, obst2_bearing_rad: float) -> int | None:
+    """The obstacle agent's state at the second-nearest obstacle (design_d3.c d3_states' st[2]), or None when it is
+    beyond the obstacle axis (its clearance plus the offset above the axis' maximum) or ``recognition.obstacles``
+    is 1. The compound function merges the agent's row there too (:func:`decide`)."""
+    dist = obst2_dist_m + cfg.obstacle_offset_m
+    if cfg.obstacles < 2 or dist > cfg.obst_axis[1]:
+        return None
+    return state_of(cfg.obst, cfg.state_dims, dist, obst2_bearing_rad)
+
+
 def recognise(
     cfg: D3Config, goal_dist_m: float, goal_bearing_rad: float, obst_dist_m: float, obst_bearing_rad: float
 ) -> tuple[int, int]:
@@ -151,19 +162,24 @@ def decide(
     epsilon: float,
     rng: P.Pcg32 | None,
     roulette_floor: int = 1,
+    obstacle2_row: Sequence[int] | None = None,
 ) -> tuple[int, int]:
     """(action, source agent K) as the firmware decides on int16 rows (row n: table n's row at its agent's
-    state): Q_All = min over the agents of mask ``agents`` (ties to the lower table), the policy on Q_All."""
+    state): Q_All = min over the agents of mask ``agents`` (ties to the lower table), the policy on Q_All.
+    ``obstacle2_row``: the obstacle agent's row at the second obstacle, merged after the agent's own row when both
+    agents are (the compound function; a tie goes to the goal agent, K is the obstacle agent either way)."""
     ids = [n for n in range(len(rows)) if agents & (1 << n)]
+    merged = [(rows[n], n) for n in ids]
+    if obstacle2_row is not None and len(ids) == 2:
+        merged.append((obstacle2_row, OBSTACLE))
     na = len(rows[ids[0]])
     q_all = []
     k_of = []
     for a in range(na):
-        k = ids[0]
-        q = int(rows[k][a])
-        for n in ids[1:]:
-            if int(rows[n][a]) < q:
-                q, k = int(rows[n][a]), n
+        q, k = int(merged[0][0][a]), merged[0][1]
+        for row, n in merged[1:]:
+            if int(row[a]) < q:
+                q, k = int(row[a]), n
         q_all.append(q)
         k_of.append(k)
     if policy == "greedy" or rng is None:
@@ -339,9 +355,13 @@ class Reference:
         self.rng = P.mode_rng(trial_seed)
         self.policy, self.epsilon, self.agents = policy, epsilon, agents
 
-    def decide_at(self, states: tuple[int, int]) -> tuple[int, int]:
+    def decide_at(self, states: tuple[int, ...]) -> tuple[int, int]:
+        """The decision at ``(goal state, obstacle state[, second-obstacle state])``; the third None or negative
+        (the EXPERIENCE record's -1): no second obstacle in range."""
         rows = [quantise(self.q[n][states[n]], FRAC_BITS).tolist() for n in (GOAL, OBSTACLE)]
-        return decide(rows, self.agents, self.policy, self.epsilon, self.rng)
+        s2 = states[2] if len(states) > 2 else None
+        row2 = quantise(self.q[OBSTACLE][s2], FRAC_BITS).tolist() if s2 is not None and s2 >= 0 else None
+        return decide(rows, self.agents, self.policy, self.epsilon, self.rng, obstacle2_row=row2)
 
     def learn(self, agent: int, s: int, a: int, reward: float, s_next: int | None) -> float:
         updates(self.cfg, agent, self.q[agent], s, a, reward, s_next)

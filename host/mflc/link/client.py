@@ -1007,10 +1007,23 @@ class FirmwareClient:
         obst_bearing: float,
         flags: int = 0,
         timeout: float | None = None,
+        obst2_dist: float = 30.0,
+        obst2_bearing: float = 0.0,
     ) -> tuple[M.ActRobotMsg, list[M.ExperienceMsg]]:
-        """One lockstep tick of the mobile robot (HIL_ROBOT -> ACT_ROBOT); SI units (m, rad)."""
+        """One lockstep tick of the mobile robot (HIL_ROBOT -> ACT_ROBOT); SI units (m, rad). The second-nearest
+        obstacle defaults to none (30 m)."""
         msg = M.HilRobotMsg.from_si(
-            tick & 0xFFFF, x, y, heading, goal_dist, goal_bearing, obst_dist, obst_bearing, flags & 0xFF
+            tick & 0xFFFF,
+            x,
+            y,
+            heading,
+            goal_dist,
+            goal_bearing,
+            obst_dist,
+            obst_bearing,
+            obst2_dist,
+            obst2_bearing,
+            flags & 0xFF,
         )
         return self.step_hil(msg, M.ActRobotMsg, timeout)  # type: ignore[return-value]
 

@@ -15,7 +15,7 @@ from typing import ClassVar, NamedTuple
 from mflc.errors import DecodeError, EncodeError
 
 PROTOCOL_VERSION = 2
-SCHEMA_HASH = 0x179B49F2
+SCHEMA_HASH = 0x16E74A1C
 MAX_PAYLOAD = 520
 TABLE_CHUNK_SIZE = 512
 TABLE_GRANULE = 32
@@ -595,18 +595,18 @@ class HilDroneMsg(Message):
 
 @dataclass
 class HilRobotMsg(Message):
-    """Mobile robot for one tick (D3): tracked pose, and the goal and nearest obstacle relative to the robot. (sim->fw)"""
+    """Mobile robot for one tick (D3): tracked pose, and the goal and the two nearest obstacles relative to the robot. (sim->fw)"""
 
     ID: ClassVar[int] = 7
     NAME: ClassVar[str] = "HIL_ROBOT"
-    CRC_EXTRA: ClassVar[int] = 207
+    CRC_EXTRA: ClassVar[int] = 116
     PRIORITY: ClassVar[int] = 0
-    FIXED_LEN: ClassVar[int] = 19
-    MAX_LEN: ClassVar[int] = 19
+    FIXED_LEN: ClassVar[int] = 23
+    MAX_LEN: ClassVar[int] = 23
     FROZEN: ClassVar[bool] = False
     DIR: ClassVar[str] = "sim->fw"
     HAS_SEQ: ClassVar[bool] = True
-    _FMT: ClassVar[struct.Struct] = struct.Struct("<HhhhhhhhBH")
+    _FMT: ClassVar[struct.Struct] = struct.Struct("<HhhhhhhhhhBH")
 
     tick: int = 0  # tick number (wraps)
     x: int = 0  # tracked x position [m, x0.001]
@@ -616,10 +616,12 @@ class HilRobotMsg(Message):
     goal_bearing: int = 0  # bearing of the goal from the heading [rad, x0.0001]
     obst_dist: int = 0  # distance to the nearest obstacle surface [m, x0.001]
     obst_bearing: int = 0  # bearing of the nearest obstacle [rad, x0.0001]
+    obst2_dist: int = 0  # distance to the second-nearest obstacle surface (30 m or more: none); the obstacle agent's knowledge is applied to it too [m, x0.001]
+    obst2_bearing: int = 0  # bearing of the second-nearest obstacle [rad, x0.0001]
     flags: int = 0  # bit0 command done (previous rotation/travel finished), bit1 collision
     seq: int = 0  # sequence id of the last request sent before this frame (the tick runs only after it)
 
-    SCALES: ClassVar[dict[str, float]] = {"x": 0.001, "y": 0.001, "heading": 0.0001, "goal_dist": 0.001, "goal_bearing": 0.0001, "obst_dist": 0.001, "obst_bearing": 0.0001}
+    SCALES: ClassVar[dict[str, float]] = {"x": 0.001, "y": 0.001, "heading": 0.0001, "goal_dist": 0.001, "goal_bearing": 0.0001, "obst_dist": 0.001, "obst_bearing": 0.0001, "obst2_dist": 0.001, "obst2_bearing": 0.0001}
 
     @property
     def x_si(self) -> float:
@@ -656,8 +658,18 @@ class HilRobotMsg(Message):
         """obst_bearing in rad."""
         return self.obst_bearing * 0.0001
 
+    @property
+    def obst2_dist_si(self) -> float:
+        """obst2_dist in m."""
+        return self.obst2_dist * 0.001
+
+    @property
+    def obst2_bearing_si(self) -> float:
+        """obst2_bearing in rad."""
+        return self.obst2_bearing * 0.0001
+
     @classmethod
-    def from_si(cls, tick: int = 0, x: float = 0.0, y: float = 0.0, heading: float = 0.0, goal_dist: float = 0.0, goal_bearing: float = 0.0, obst_dist: float = 0.0, obst_bearing: float = 0.0, flags: int = 0, seq: int = 0) -> HilRobotMsg:
+    def from_si(cls, tick: int = 0, x: float = 0.0, y: float = 0.0, heading: float = 0.0, goal_dist: float = 0.0, goal_bearing: float = 0.0, obst_dist: float = 0.0, obst_bearing: float = 0.0, obst2_dist: float = 0.0, obst2_bearing: float = 0.0, flags: int = 0, seq: int = 0) -> HilRobotMsg:
         """The message from SI values (scaled fields: nearest count, saturated to the field's range; NaN raises EncodeError)."""
         try:
             q_x = round(x * 1000.0)
@@ -701,10 +713,22 @@ class HilRobotMsg(Message):
             q_obst_bearing = _saturate(obst_bearing, -32768, 32767, "HIL_ROBOT.obst_bearing")
         if q_obst_bearing < -32768 or q_obst_bearing > 32767:
             q_obst_bearing = -32768 if q_obst_bearing < -32768 else 32767
-        return cls(tick, q_x, q_y, q_heading, q_goal_dist, q_goal_bearing, q_obst_dist, q_obst_bearing, flags, seq)
+        try:
+            q_obst2_dist = round(obst2_dist * 1000.0)
+        except (ValueError, OverflowError):
+            q_obst2_dist = _saturate(obst2_dist, -32768, 32767, "HIL_ROBOT.obst2_dist")
+        if q_obst2_dist < -32768 or q_obst2_dist > 32767:
+            q_obst2_dist = -32768 if q_obst2_dist < -32768 else 32767
+        try:
+            q_obst2_bearing = round(obst2_bearing * 10000.0)
+        except (ValueError, OverflowError):
+            q_obst2_bearing = _saturate(obst2_bearing, -32768, 32767, "HIL_ROBOT.obst2_bearing")
+        if q_obst2_bearing < -32768 or q_obst2_bearing > 32767:
+            q_obst2_bearing = -32768 if q_obst2_bearing < -32768 else 32767
+        return cls(tick, q_x, q_y, q_heading, q_goal_dist, q_goal_bearing, q_obst_dist, q_obst_bearing, q_obst2_dist, q_obst2_bearing, flags, seq)
 
     @classmethod
-    def encode_si(cls, tick: int = 0, x: float = 0.0, y: float = 0.0, heading: float = 0.0, goal_dist: float = 0.0, goal_bearing: float = 0.0, obst_dist: float = 0.0, obst_bearing: float = 0.0, flags: int = 0, seq: int = 0) -> bytes:
+    def encode_si(cls, tick: int = 0, x: float = 0.0, y: float = 0.0, heading: float = 0.0, goal_dist: float = 0.0, goal_bearing: float = 0.0, obst_dist: float = 0.0, obst_bearing: float = 0.0, obst2_dist: float = 0.0, obst2_bearing: float = 0.0, flags: int = 0, seq: int = 0) -> bytes:
         """The payload of from_si(...) without building the message (for per-tick hot paths)."""
         try:
             q_x = round(x * 1000.0)
@@ -749,13 +773,25 @@ class HilRobotMsg(Message):
         if q_obst_bearing < -32768 or q_obst_bearing > 32767:
             q_obst_bearing = -32768 if q_obst_bearing < -32768 else 32767
         try:
-            return cls._FMT.pack(tick, q_x, q_y, q_heading, q_goal_dist, q_goal_bearing, q_obst_dist, q_obst_bearing, flags, seq)
+            q_obst2_dist = round(obst2_dist * 1000.0)
+        except (ValueError, OverflowError):
+            q_obst2_dist = _saturate(obst2_dist, -32768, 32767, "HIL_ROBOT.obst2_dist")
+        if q_obst2_dist < -32768 or q_obst2_dist > 32767:
+            q_obst2_dist = -32768 if q_obst2_dist < -32768 else 32767
+        try:
+            q_obst2_bearing = round(obst2_bearing * 10000.0)
+        except (ValueError, OverflowError):
+            q_obst2_bearing = _saturate(obst2_bearing, -32768, 32767, "HIL_ROBOT.obst2_bearing")
+        if q_obst2_bearing < -32768 or q_obst2_bearing > 32767:
+            q_obst2_bearing = -32768 if q_obst2_bearing < -32768 else 32767
+        try:
+            return cls._FMT.pack(tick, q_x, q_y, q_heading, q_goal_dist, q_goal_bearing, q_obst_dist, q_obst_bearing, q_obst2_dist, q_obst2_bearing, flags, seq)
         except struct.error as e:
             raise EncodeError(f"HIL_ROBOT: {e}") from e
 
     def encode(self) -> bytes:
         try:
-            out = self._FMT.pack(self.tick, self.x, self.y, self.heading, self.goal_dist, self.goal_bearing, self.obst_dist, self.obst_bearing, self.flags, self.seq)
+            out = self._FMT.pack(self.tick, self.x, self.y, self.heading, self.goal_dist, self.goal_bearing, self.obst_dist, self.obst_bearing, self.obst2_dist, self.obst2_bearing, self.flags, self.seq)
         except struct.error as e:
             raise EncodeError(f"HIL_ROBOT: {e}") from e
         return out
@@ -763,9 +799,9 @@ class HilRobotMsg(Message):
     @classmethod
     def decode(cls, payload: bytes) -> HilRobotMsg:
         if len(payload) != cls.FIXED_LEN:
-            raise DecodeError(f"HIL_ROBOT: payload of {len(payload)} B, expected 19", "length")
+            raise DecodeError(f"HIL_ROBOT: payload of {len(payload)} B, expected 23", "length")
         vals = cls._FMT.unpack_from(payload, 0)
-        return cls(tick=vals[0], x=vals[1], y=vals[2], heading=vals[3], goal_dist=vals[4], goal_bearing=vals[5], obst_dist=vals[6], obst_bearing=vals[7], flags=vals[8], seq=vals[9])
+        return cls(tick=vals[0], x=vals[1], y=vals[2], heading=vals[3], goal_dist=vals[4], goal_bearing=vals[5], obst_dist=vals[6], obst_bearing=vals[7], obst2_dist=vals[8], obst2_bearing=vals[9], flags=vals[10], seq=vals[11])
 
 @dataclass
 class ActCartMsg(Message):
@@ -1921,14 +1957,15 @@ class D3RobotRaw(NamedTuple):
     obst_state_prev: int  # obstacle agent's state at the previous decision
     goal_state: int  # goal agent's state now
     obst_state: int  # obstacle agent's state now
+    obst2_state_prev: int  # obstacle agent's state at the second obstacle at the previous decision (-1: none in range, or a training phase)
 
     @classmethod
     def of(cls, raw: Sequence[int]) -> D3RobotRaw:
         """Decodes the raw int16 values; DecodeError(code="raw") if they do not fit the layout."""
-        if len(raw) != 11:
-            raise DecodeError(f"EXPERIENCE of D3_ROBOT: {len(raw)} raw values, expected 11", "raw")
+        if len(raw) != 12:
+            raise DecodeError(f"EXPERIENCE of D3_ROBOT: {len(raw)} raw values, expected 12", "raw")
         try:
-            return cls(raw[0] * 0.001, raw[1] * 0.0001, raw[2] * 0.001, raw[3] * 0.0001, raw[4], raw[5] * 0.001, raw[6] * 0.001, raw[7], raw[8], raw[9], raw[10])
+            return cls(raw[0] * 0.001, raw[1] * 0.0001, raw[2] * 0.001, raw[3] * 0.0001, raw[4], raw[5] * 0.001, raw[6] * 0.001, raw[7], raw[8], raw[9], raw[10], raw[11])
         except ValueError as e:
             raise DecodeError(f"EXPERIENCE of D3_ROBOT: {e}", "raw") from e
 
