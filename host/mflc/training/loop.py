@@ -25,7 +25,7 @@ import logging
 import os
 import signal
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -283,14 +283,15 @@ class Trainer:
     def stop_requested(self) -> bool:
         return self._stop
 
-    def run(self) -> Progress:
-        """Runs (or resumes) the schedule; returns the progress with every trial."""
+    def _watched(self, body: Callable[[], None]) -> None:
+        """Runs ``body`` between the callbacks' on_start and on_end (on_error first if it raises), Ctrl-C
+        stopping it at the next tick (:meth:`request_stop`) when this is the main thread."""
         main = threading.current_thread() is threading.main_thread()
         old = signal.signal(signal.SIGINT, self.request_stop) if main else None
         try:
             for c in self.callbacks:
                 c.on_start(self)
-            self._run()
+            body()
         except Stop:
             pass
         except BaseException as e:
@@ -302,6 +303,10 @@ class Trainer:
                 signal.signal(signal.SIGINT, old)
             for c in self.callbacks:
                 c.on_end(self)
+
+    def run(self) -> Progress:
+        """Runs (or resumes) the schedule; returns the progress with every trial."""
+        self._watched(self._run)
         self.finalise()
         return self.prog
 
@@ -324,19 +329,7 @@ class Trainer:
         d, rig = self.design, self.rig
         if not d.realtime_capable or not hasattr(rig, "run_realtime"):
             raise ConfigError(f"{d.name}: design {d.key} on a {d.rig_kind} rig cannot be judged in real time yet")
-        for c in self.callbacks:
-            c.on_start(self)
-        try:
-            self._run_realtime(seconds, plant_clock)
-        except Stop:
-            pass
-        except BaseException as e:
-            for c in self.callbacks:
-                c.on_error(self, e)
-            raise
-        finally:
-            for c in self.callbacks:
-                c.on_end(self)
+        self._watched(lambda: self._run_realtime(seconds, plant_clock))
         return self.prog
 
     def _run_realtime(self, seconds: float, plant_clock: str) -> None:
