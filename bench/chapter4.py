@@ -14,7 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import print_results, result, write_result
+from common import cartpole_rate, print_results, result, write_result
 
 from mflc.cli import run_training
 
@@ -37,11 +37,17 @@ def main(argv: list[str] | None = None) -> None:
             s, _ = run_training("d3_compound_robot", on, out=Path(tmp) / on, progress=False, quiet=True, pin="auto",
                                 overrides=sets)
             wall = time.perf_counter() - t0
+            ref = cartpole_rate()  # the reference rate, in the same run, on the core the run was pinned to
+            ticks_per_s = s["ticks"] / s["wall_time_s"]
             label = "seed's schedule" if f == 1.0 else f"{f:g} of the seed's schedule ({s['trials']} episodes)"
             out.append(result(f"chapter 4 {label}: wall time", wall, "s", on, episodes=s["trials"],
                               sim_time_s=s["sim_time_s"], ticks=s["ticks"]))
             out.append(result(f"chapter 4 {label}: simulated seconds per wall second",
                               s["sim_seconds_per_wall_second"], "x", on))
+            out.append(result(f"chapter 4 {label}: ticks per second", ticks_per_s, "1/s", on))
+            out.append(result("CartPole-v1 bare step rate (same run, same core)", ref, "1/s", "host"))
+            out.append(result(f"chapter 4 {label}: ticks per second / CartPole-v1 steps per second",
+                              ticks_per_s / ref, "ratio", on))
             if f != 1.0:
                 out.append(result("chapter 4 seed's schedule: extrapolated wall time", wall / f, "s", on,
                                   extrapolated_from=s["trials"]))
