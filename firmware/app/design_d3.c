@@ -15,7 +15,8 @@
  * state of the same obstacle agent: its row enters the merge beside the agent's row at the nearest obstacle, so
  * Q_All is the min over both (an action is as bad as it is near either) and the agent objects to an action that
  * leaves one obstacle for the other; K is the obstacle agent whichever of its rows gave the min. Only the compound
- * function (d3_agents 3) does this; in the training phases each agent decides on its own state alone. Learning is unchanged: the agent's state is the nearest obstacle's, and only it is updated.
+ * function (d3_agents 3) does this; in the training phases each agent decides on its own state alone. Learning is
+ * unchanged: the agent's state is the nearest obstacle's, and only that entry is updated.
  * A decision is taken on the first running tick after EPISODE start and on every tick whose HIL_ROBOT
  * flags bit0 (previous command done) is set: d3_merge (eq. 4.7-4.9) builds Q_All = min(Q1, Q2) and
  * K per action over the agents d3_agents names (bit n: table n; one agent alone in the training phases);
