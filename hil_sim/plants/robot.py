@@ -235,21 +235,7 @@ def nearest_obstacle_or_edge(
     """As :func:`nearest_obstacle`, the field's edge counting as an obstacle too: the nearest of the obstacles
     and the four edges (an edge's clearance is the distance to it minus the body radius, its bearing the
     direction of the edge's nearest point, i.e. perpendicular to it; ``index`` -1 to -4)."""
-    best = nearest_obstacle(pose, field_map, body_radius_m)
-    x0, x1, y0, y1 = field_map.bounds_m
-    px, py = float(pose[0]), float(pose[1])
-    for i, (d, ang, dx, dy) in enumerate(
-        (
-            (px - x0, math.pi, x0 - px, 0.0),
-            (x1 - px, 0.0, x1 - px, 0.0),
-            (py - y0, -math.pi / 2, 0.0, y0 - py),
-            (y1 - py, math.pi / 2, 0.0, y1 - py),
-        )
-    ):
-        c = d - body_radius_m
-        if c < best.clearance_m:
-            best = ObstacleInfo(c, wrap_angle(ang - float(pose[2])), dx, dy, -1 - i)
-    return best
+    return nearest_obstacles(pose, field_map, body_radius_m, edges=True)[0]  # four edges: never empty
 
 
 def nearest_obstacles(
