@@ -279,8 +279,15 @@ def gen_c_header(proto: dict, enums: dict, msgs: list[Message], shash: int) -> s
     for q in proto["params"]:
         w(f"#define MFLC_PARAM_{q['name'].upper()} {q['id']}u /* {q['doc']} */")
     w(f"#define MFLC_PARAM_COUNT {len(proto['params'])}u\n")
-    w("typedef struct {\n    uint16_t id;\n    uint8_t type;      /* enum mflc_param_type */\n    uint8_t idle_only; /* settable only in mode IDLE */\n"
-      "    int32_t min, max, def; /* raw values (Q16.16 for MFLC_PARAM_Q16) */\n#ifndef MFLC_CODEC_FIRMWARE\n    const char *name; /* not in firmware images: they never print it */\n#endif\n} mflc_param_info_t;\n")
+    if max(q["id"] for q in proto["params"]) > 255:
+        raise SystemExit("protogen: parameter ids must be below 256 (firmware images keep them in a byte)")
+    w("/* Firmware images (MFLC_CODEC_FIRMWARE) keep the id in a byte and pack the entry (15 B instead of 16: the")
+    w("   table is 1.5 KB of a 32 KiB image; the Cortex-M4 loads the unaligned words itself). */")
+    w("typedef struct {\n    int32_t min, max, def; /* raw values (Q16.16 for MFLC_PARAM_Q16) */\n#ifdef MFLC_CODEC_FIRMWARE\n"
+      "    uint8_t id;\n#else\n    uint16_t id;\n#endif\n    uint8_t type;      /* enum mflc_param_type */\n"
+      "    uint8_t idle_only; /* settable only in mode IDLE */\n#ifndef MFLC_CODEC_FIRMWARE\n"
+      "    const char *name; /* not in firmware images: they never print it */\n#endif\n}\n#ifdef MFLC_CODEC_FIRMWARE\n"
+      "__attribute__((packed))\n#endif\nmflc_param_info_t;\n")
     w("/* All parameters, sorted by id. */")
     w("extern const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT];\n")
     w("/* Static facts about one message id. */")
@@ -339,7 +346,8 @@ def gen_c_source(proto: dict, enums: dict, msgs: list[Message]) -> str:
     w("#include <string.h>\n")
     w("/* Firmware images (MFLC_CODEC_FIRMWARE) carry no message or parameter names (they never print them), nor the")
     w("   message's id in its info entry (mflc_msg_info(id) finds the entry by the id). */")
-    w("#ifdef MFLC_CODEC_FIRMWARE\n#define NAME(s)\n#define ID(v)\n#else\n#define NAME(s) s,\n#define ID(v) v,\n#endif\n")
+    w("#ifdef MFLC_CODEC_FIRMWARE\n#define NAME(s)\n#define NAMED(s)\n#define ID(v)\n#else\n#define NAME(s) s,\n#define NAMED(s) .name = s\n"
+      "#define ID(v) v,\n#endif\n")
     w("static const mflc_msg_info_t k_info[] = {")
     for m in msgs:
         v = m.var_field
@@ -349,7 +357,8 @@ def gen_c_source(proto: dict, enums: dict, msgs: list[Message]) -> str:
     w("const mflc_param_info_t mflc_params[MFLC_PARAM_COUNT] = {")
     for q in proto["params"]:
         mn = f"{q['min']}" if q['min'] != -2**31 else "INT32_MIN"
-        w(f"    {{{q['id']}u, {tcode[q['type']]}, {int(q['idle_only'])}u, {mn}, {q['max']}, {q['default']}, NAME(\"{q['name']}\")}},")
+        w(f"    {{.id = {q['id']}u, .type = {tcode[q['type']]}, .idle_only = {int(q['idle_only'])}u, .min = {mn}, "
+          f".max = {q['max']}, .def = {q['default']}, NAMED(\"{q['name']}\")}},")
     w("};\n")
     w("const mflc_msg_info_t *mflc_msg_info(uint8_t id)\n{")
     ids = [m.id for m in msgs]

@@ -587,7 +587,7 @@ static void report_failsafe(app_t *a)
     if (ev & FAILSAFE_EVT_ENTERED) {
         a->failsafes++;
         app_send_text(a, MFLC_SEVERITY_WARNING, APP_EVT_FAILSAFE_ENTERED,
-                      (a->fs.reasons & FAILSAFE_REASON_SILENT) ? "failsafe engaged: link silent (firmware clock)"
+                      (a->fs.reasons & FAILSAFE_REASON_SILENT) ? "failsafe engaged: link silent (fw clock)"
                       : (a->fs.reasons & FAILSAFE_REASON_LINK) ? "failsafe engaged: host link silent"
                                                                 : "failsafe engaged: constraint guard");
         send_heartbeat(a, 0);
@@ -650,10 +650,10 @@ static void tick_boundary(app_t *a)
         }
         uint32_t errs = st->update_errors;
         if (qtable_tick_boundary(st)) {
-            app_send_text(a, MFLC_SEVERITY_INFO, APP_EVT_TABLE_SWAPPED, "table swapped at tick boundary");
+            app_send_text(a, MFLC_SEVERITY_INFO, APP_EVT_TABLE_SWAPPED, "table swapped");
         }
         if (st->update_errors != errs) {
-            app_send_text(a, MFLC_SEVERITY_ERROR, APP_EVT_UPDATE_LOST, "Q update not applied: sparse table full");
+            app_send_text(a, MFLC_SEVERITY_ERROR, APP_EVT_UPDATE_LOST, "Q update lost: table full");
         }
     }
 }
@@ -671,7 +671,7 @@ static void run_tick(app_t *a)
             th = app_from_raw(a->sensor.u.hil_cart.theta, 10000);
         }
         if (failsafe_clear_guard(&a->fs, x, th) < 0) {
-            app_send_text(a, MFLC_SEVERITY_CRITICAL, APP_EVT_GUARD, "constraint guard kept: rig beyond limits");
+            app_send_text(a, MFLC_SEVERITY_CRITICAL, APP_EVT_GUARD, "guard kept: rig beyond limits");
         }
     }
     bool running = a->configured && (a->mode == MFLC_MODE_LOCKSTEP || a->mode == MFLC_MODE_FREE_RUN);
@@ -725,7 +725,7 @@ static void send_table_status(app_t *a, uint8_t table, uint16_t seq)
     uint32_t errs = st->update_errors;
     qtable_apply_pending(st);
     if (st->update_errors != errs) {
-        app_send_text(a, MFLC_SEVERITY_ERROR, APP_EVT_UPDATE_LOST, "Q update not applied: sparse table full");
+        app_send_text(a, MFLC_SEVERITY_ERROR, APP_EVT_UPDATE_LOST, "Q update lost: table full");
     }
     qtable_identity_t id;
     qtable_identity(st, &id);

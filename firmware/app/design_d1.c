@@ -238,7 +238,7 @@ static void d1_tick(app_t *a, bool running)
         }
         if (t.flags & D1_TICK_INIT_TIMEOUT) {
             app_send_text(a, MFLC_SEVERITY_WARNING, APP_EVT_D1_INIT_TIMEOUT,
-                         "init timeout: operator reset needed (EPISODE start)");
+                         "init timeout: reset needed");
         }
         section = t.section;
         if (t.flags & D1_TICK_DECISION) flags |= MFLC_ACT_CART_FLAGS_DECISION;
