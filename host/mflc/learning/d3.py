@@ -33,6 +33,7 @@ import numpy as np
 from mflc.learning import policy as P
 from mflc.learning.recognition import Axis, q16_raw
 from mflc.learning.rules import learning_agent_update, quantise
+from mflc.protocol.messages import PARAMS
 
 __all__ = [
     "D3Config",
@@ -350,6 +351,8 @@ class Reference:
         self.policy = "greedy"
         self.epsilon = 0.0
         self.agents = 3
+        #: the firmware's roulette_floor (the schema's default unless a run sets it)
+        self.roulette_floor = PARAMS["roulette_floor"].default
 
     def start(self, trial_seed: int, policy: str, epsilon: float, agents: int) -> None:
         self.rng = P.mode_rng(trial_seed)
@@ -361,7 +364,7 @@ class Reference:
         rows = [quantise(self.q[n][states[n]], FRAC_BITS).tolist() for n in (GOAL, OBSTACLE)]
         s2 = states[2] if len(states) > 2 else None
         row2 = quantise(self.q[OBSTACLE][s2], FRAC_BITS).tolist() if s2 is not None and s2 >= 0 else None
-        return decide(rows, self.agents, self.policy, self.epsilon, self.rng, obstacle2_row=row2)
+        return decide(rows, self.agents, self.policy, self.epsilon, self.rng, self.roulette_floor, obstacle2_row=row2)
 
     def learn(self, agent: int, s: int, a: int, reward: float, s_next: int | None) -> float:
         updates(self.cfg, agent, self.q[agent], s, a, reward, s_next)
