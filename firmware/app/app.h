@@ -130,6 +130,7 @@ typedef struct {
 typedef struct {
     disc_axis_t axes[4];         /* dG, dO (state axes of tables 0, 1), rotation, travel (action axes) */
     uint32_t n_travel;           /* travel grid points (action k = i_rot * n_travel + i_travel) */
+    uint32_t n_obst;             /* obstacle axis points (the lateral index of the obstacle's state) */
     bool pending;                /* decide on the next running tick whatever the done flag */
     bool stopped;                /* EPISODE end: no new command until the next start */
     bool have_prev;

@@ -40,7 +40,8 @@ static int d3_configure(app_t *a)
     d->axes[2] = (disc_axis_t){P(D3_ROT_MIN), P(D3_ROT_MAX), P(D3_ROT_STEP)};
     d->axes[3] = (disc_axis_t){P(D3_TR_MIN), P(D3_TR_MAX), P(D3_TR_STEP)};
     uint32_t nrot, ntr;
-    if ((rc = disc_axis_bins(&d->axes[2], &nrot)) < 0 || (rc = disc_axis_bins(&d->axes[3], &ntr)) < 0) {
+    if ((rc = disc_axis_bins(&d->axes[2], &nrot)) < 0 || (rc = disc_axis_bins(&d->axes[3], &ntr)) < 0 ||
+        (rc = disc_axis_bins(&d->axes[1], &d->n_obst)) < 0) {
         return rc;
     }
     if (nrot * ntr > QTABLE_MAX_ACTIONS) {
@@ -183,10 +184,16 @@ static void d3_tick(app_t *a, bool running)
             ok = ok && rows[n_agents] != NULL;
             ids[n_agents++] = 1u;
         }
+        /* the compound function's ties turn away from the nearest obstacle: with it on the right (the lateral
+         * index of its state below the axis' centre) the merge and the policy see the rotations reversed, so a
+         * row of equal values turns left, as the mirror image of the same row with the obstacle on the left
+         * turns right */
+        uint32_t lat = P(D3_STATE_DIMS) == 2 ? st[1] % d->n_obst : st[1];
+        uint32_t flip = n_agents >= 2u && lat < d->n_obst / 2u ? d->n_travel : 0u;
         int16_t q_all[QTABLE_MAX_ACTIONS];
         uint8_t k_of[QTABLE_MAX_ACTIONS];
         uint32_t act = 0, src = 0;
-        if (!ok || n_agents == 0u || d3_merge(rows, n_agents, na, &act, &src, q_all, k_of) < 0) {
+        if (!ok || n_agents == 0u || d3_merge(rows, n_agents, na, flip, &act, &src, q_all, k_of) < 0) {
             act = 0;
             src = ids[0];
         } else {
@@ -195,6 +202,7 @@ static void d3_tick(app_t *a, bool running)
                 act = pick;
             }
             src = ids[k_of[act]];
+            act = d3_mirror(act, na, flip);
         }
         d3_experience(a, in, st, (uint16_t)act, 0);
         q16_t rot = 0, tr = 0;

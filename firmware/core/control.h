@@ -368,9 +368,17 @@ MFLC_WARN_UNUSED int d2_drone_decide(d2_drone_t *c, policy_t *p, const int16_t *
 /* Maximum number of merged agents and actions. */
 #define D3_MAX_AGENTS 8u
 
+/* The mirror image of action a when the actions are a grid of n_actions / n_minor major points (reversed) by
+ * n_minor minor points (kept), minor fastest: d3_mirror(a) = (n_major - 1 - a / n_minor) * n_minor + a % n_minor;
+ * n_minor 0: a itself. Its own inverse. */
+uint32_t d3_mirror(uint32_t a, uint32_t n_actions, uint32_t n_minor);
+
 /* Merge n_agents rows of n_actions entries (same Q format); q_all_out/k_out (n_actions each) may be NULL.
- * Errors: MFLC_ERR_ARG (NULL rows, 0 or too many agents/actions). */
-MFLC_WARN_UNUSED int d3_merge(const int16_t *const *rows, uint32_t n_agents, uint32_t n_actions,
+ * mirror_nt 0: entry a of the outputs (and action_out) is action a; otherwise it is action
+ * d3_mirror(a, n_actions, mirror_nt), so the argmax's ties and a policy applied to q_all_out go to the mirror image
+ * of the lowest action (map the chosen entry back with d3_mirror).
+ * Errors: MFLC_ERR_ARG (NULL rows, 0 or too many agents/actions, n_actions not a multiple of mirror_nt). */
+MFLC_WARN_UNUSED int d3_merge(const int16_t *const *rows, uint32_t n_agents, uint32_t n_actions, uint32_t mirror_nt,
                               uint32_t *action_out, uint32_t *source_out, int16_t *q_all_out, uint8_t *k_out);
 
 #endif /* MFLC_CONTROL_H */

@@ -3,12 +3,18 @@
 
 #include <stddef.h>
 
-/* Q_All(a) = min_n Q_n(a), K(a) = argmin_n (ties lowest n); action = argmax_a Q_All (ties lowest a). */
-int d3_merge(const int16_t *const *rows, uint32_t n_agents, uint32_t n_actions, uint32_t *action_out,
-             uint32_t *source_out, int16_t *q_all_out, uint8_t *k_out)
+/* Q_All(a) = min_n Q_n(a), K(a) = argmin_n (ties lowest n); action = argmax_a Q_All (ties lowest a); with
+ * mirror_nt, entry a of the outputs is action d3_mirror(a, n_actions, mirror_nt). */
+uint32_t d3_mirror(uint32_t a, uint32_t n_actions, uint32_t n_minor)
+{
+    return n_minor ? n_actions - n_minor - a + 2u * (a % n_minor) : a;
+}
+
+int d3_merge(const int16_t *const *rows, uint32_t n_agents, uint32_t n_actions, uint32_t mirror_nt,
+             uint32_t *action_out, uint32_t *source_out, int16_t *q_all_out, uint8_t *k_out)
 {
     if (rows == NULL || action_out == NULL || source_out == NULL || n_agents == 0u || n_agents > D3_MAX_AGENTS ||
-        n_actions == 0u) {
+        n_actions == 0u || (mirror_nt && n_actions % mirror_nt)) {
         return MFLC_ERR_ARG;
     }
     for (uint32_t n = 0u; n < n_agents; n++) {
@@ -17,11 +23,11 @@ int d3_merge(const int16_t *const *rows, uint32_t n_agents, uint32_t n_actions, 
     uint32_t best_a = 0u, best_k = 0u;
     int16_t best_q = 0;
     for (uint32_t a = 0u; a < n_actions; a++) {
-        uint32_t kmin = 0u;
-        int16_t qmin = rows[0][a];
+        uint32_t kmin = 0u, m = d3_mirror(a, n_actions, mirror_nt);
+        int16_t qmin = rows[0][m];
         for (uint32_t n = 1u; n < n_agents; n++) {
-            if (rows[n][a] < qmin) { /* strict: the lowest agent index wins a tie */
-                qmin = rows[n][a];
+            if (rows[n][m] < qmin) { /* strict: the lowest agent index wins a tie */
+                qmin = rows[n][m];
                 kmin = n;
             }
         }

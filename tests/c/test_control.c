@@ -645,7 +645,7 @@ static void test_d3_merge(void)
     uint32_t a = 99, k = 99;
     int16_t qa[4];
     uint8_t ks[4];
-    CHECK_EQ(d3_merge(rows, 2, 4, &a, &k, qa, ks), MFLC_OK);
+    CHECK_EQ(d3_merge(rows, 2, 4, 0, &a, &k, qa, ks), MFLC_OK);
     /* Q_All = {0.5, 0.2, 0.6, 0.6}, K = {2, 1, 1 (tie: lowest), 1} (0-based {1, 0, 0, 0}) */
     CHECK_EQ(qa[0], 2048);
     CHECK_EQ(qa[1], 819);
@@ -661,23 +661,60 @@ static void test_d3_merge(void)
     const int16_t g[3] = {4000, 3000, 100};
     const int16_t o[3] = {200, 2500, 4000};
     const int16_t *r2[2] = {g, o};
-    CHECK_EQ(d3_merge(r2, 2, 3, &a, &k, NULL, NULL), MFLC_OK);
+    CHECK_EQ(d3_merge(r2, 2, 3, 0, &a, &k, NULL, NULL), MFLC_OK);
     CHECK_EQ(a, 1);
     CHECK_EQ(k, 1);
     /* three agents */
     const int16_t h[3] = {4096, 1000, 4096};
     const int16_t *r3[3] = {g, o, h};
-    CHECK_EQ(d3_merge(r3, 3, 3, &a, &k, NULL, NULL), MFLC_OK);
+    CHECK_EQ(d3_merge(r3, 3, 3, 0, &a, &k, NULL, NULL), MFLC_OK);
     CHECK_EQ(a, 1); /* Q_All = {200, 1000, 100}, K = {1, 2, 0} */
     CHECK_EQ(k, 2);
     /* one agent: plain greedy */
-    CHECK_EQ(d3_merge(r3, 1, 3, &a, &k, NULL, NULL), MFLC_OK);
+    CHECK_EQ(d3_merge(r3, 1, 3, 0, &a, &k, NULL, NULL), MFLC_OK);
     CHECK_EQ(a, 0);
     CHECK_EQ(k, 0);
-    CHECK_EQ(d3_merge(r3, 0, 3, &a, &k, NULL, NULL), MFLC_ERR_ARG);
-    CHECK_EQ(d3_merge(r3, 3, 0, &a, &k, NULL, NULL), MFLC_ERR_ARG);
+    CHECK_EQ(d3_merge(r3, 0, 3, 0, &a, &k, NULL, NULL), MFLC_ERR_ARG);
+    CHECK_EQ(d3_merge(r3, 3, 0, 0, &a, &k, NULL, NULL), MFLC_ERR_ARG);
     const int16_t *rn[2] = {g, NULL};
-    CHECK_EQ(d3_merge(rn, 2, 3, &a, &k, NULL, NULL), MFLC_ERR_ARG);
+    CHECK_EQ(d3_merge(rn, 2, 3, 0, &a, &k, NULL, NULL), MFLC_ERR_ARG);
+}
+
+/* The mirrored merge: 3 rotations (major) x 2 travels; entry e of the outputs is action d3_mirror(e). */
+static void test_d3_merge_mirrored(void)
+{
+    /* d3_mirror: rotation reversed, travel kept, its own inverse; n_minor 0 is the identity */
+    const uint32_t want[6] = {4, 5, 2, 3, 0, 1};
+    for (uint32_t e = 0; e < 6u; e++) {
+        CHECK_EQ(d3_mirror(e, 6, 2), want[e]);
+        CHECK_EQ(d3_mirror(d3_mirror(e, 6, 2), 6, 2), e);
+        CHECK_EQ(d3_mirror(e, 6, 0), e);
+    }
+    /* a row of equal values (the obstacle agent at contact): the plain merge's tie goes to action 0 (the first
+     * rotation), the mirrored merge's to the mirror image of action 0 (the last rotation, the same travel) */
+    const int16_t z[6] = {0, 0, 0, 0, 0, 0};
+    const int16_t g[6] = {100, 200, 300, 400, 500, 600};
+    const int16_t *rows[2] = {g, z};
+    uint32_t a = 99, k = 99;
+    int16_t qa[6];
+    uint8_t ks[6];
+    CHECK_EQ(d3_merge(rows, 2, 6, 0, &a, &k, qa, ks), MFLC_OK);
+    CHECK_EQ(a, 0);
+    CHECK_EQ(d3_merge(rows, 2, 6, 2, &a, &k, qa, ks), MFLC_OK);
+    CHECK_EQ(d3_mirror(a, 6, 2), 4);
+    CHECK_EQ(k, 1);
+    /* outputs in the mirrored order: entry e holds action d3_mirror(e)'s min and source */
+    const int16_t o[6] = {4096, 4096, 50, 4096, 4096, 4096};
+    const int16_t *r2[2] = {g, o};
+    CHECK_EQ(d3_merge(r2, 2, 6, 2, &a, &k, qa, ks), MFLC_OK);
+    for (uint32_t e = 0; e < 6u; e++) {
+        uint32_t m = d3_mirror(e, 6, 2);
+        CHECK_EQ(qa[e], g[m] < o[m] ? g[m] : o[m]);
+        CHECK_EQ(ks[e], o[m] < g[m] ? 1 : 0);
+    }
+    CHECK_EQ(d3_mirror(a, 6, 2), 5); /* the best action is 5 (600) in either order */
+    CHECK_EQ(k, 0);
+    CHECK_EQ(d3_merge(r2, 2, 6, 4, &a, &k, NULL, NULL), MFLC_ERR_ARG); /* 6 actions are no grid of 4 */
 }
 
 int main(void)
@@ -692,5 +729,6 @@ int main(void)
     RUN_TEST(test_d2_drone);
     RUN_TEST(test_d2_drone_decide);
     RUN_TEST(test_d3_merge);
+    RUN_TEST(test_d3_merge_mirrored);
     return CHECK_DONE();
 }

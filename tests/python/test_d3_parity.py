@@ -2,7 +2,8 @@
 on Q_All, the source agent K) with its float reference (host/mflc/learning/d3.py), decision for decision.
 
 * Merge and selection on int16 tables full of ties: for every agent mask, policy and several MODE seeds, the
-  action and the source agent the firmware reports are the reference's.
+  action and the source agent the firmware reports are the reference's (the compound function's ties turning
+  away from an obstacle on the right included; roulette with the firmware's roulette_floor).
 * Learning: a short schedule of all three phases through the Trainer (tracker and filter in the loop); every
   decision the firmware took is replayed by the reference (its own tables, the same PCG32 draws from the
   trial's seed, the update of each record applied when the firmware applied it) and must be the same action
@@ -63,7 +64,7 @@ def test_merge_and_selection_match_the_float_reference() -> None:
         tr = Trainer(d, fw, rig=rig)
         tr.configure_firmware()
         rng = np.random.default_rng(11)
-        checked = 0
+        checked = flipped = 0
         for _ in range(4):
             # values on a coarse grid in [0, 1]: many ties within a row and between the agents
             d.q_goal[:] = rng.integers(0, 5, size=d.q_goal.shape) * 0.25
@@ -85,7 +86,9 @@ def test_merge_and_selection_match_the_float_reference() -> None:
                         ref.start(seed, policy, eps, agents)
                         assert ref.decide_at(states) == (e.action, e.table_id), (agents, policy, eps, seed, states)
                         checked += 1
+                        flipped += agents == 3 and L.obstacle_on_right(d.cfg, states[1])
         assert checked == 4 * 3 * 4 * 3
+        assert flipped >= 6, f"only {flipped} compound decisions with the obstacle on the right (ties turned left)"
     finally:
         fw.close()
 

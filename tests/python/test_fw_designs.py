@@ -538,3 +538,46 @@ def test_d3_second_obstacle_joins_the_compound_merge_only(fw):
                 assert e.raw[11] == prev[3]
             prev = (a, k, (sg, so)[k], so2 if merged else -1)
     assert used >= 15 and ignored >= 15 and changed >= 3, (used, ignored, changed)
+
+
+def test_d3_compound_ties_turn_away_from_the_nearest_obstacle(fw):
+    """A row of equal values (the obstacle agent near contact, where every action ended inside the contact
+    clearance and its values fell to 0): in the compound function the merge's tie turns away from the nearest
+    obstacle, the largest left turn with it on the right and the largest right turn with it on the left, each
+    with the shortest travel; straight ahead (the centre column of its state) and in the obstacle agent's own
+    training phase the tie stays with action 0. The record names the action executed and the source agent."""
+    import math
+
+    fw.set_param("design", 4)
+    fw.set_param("d3_state_dims", 2)
+    fw.set_param("d3_o_offset", 0.5)
+    rng = np.random.default_rng(21)
+    q1 = rng.integers(1, 4097, size=(121, 15)).astype(np.int16)  # the goal agent has an opinion everywhere
+    q2 = np.zeros((81, 15), np.int16)  # the obstacle agent objects equally to every action
+    for tid, (t, ax) in enumerate(((q1, D3_G), (q2, D3_O))):
+        st = fw.push_table(tid, t, version=1, disc_hash=disc_hash([ax, ax], [D3_ROT, D3_TR]))
+        assert st.state == M.TableState.READY
+    step(fw, robot(0, 5, 0.3, 1, -0.5, flags=0), M.ActRobotMsg)
+    fw.set_mode(M.Mode.LOCKSTEP, M.Policy.GREEDY)
+    fw.episode(1, target=(3.0, 2.0))
+    left_turn, right_turn = 4 * 3, 0  # (rotation +1 rad, travel 0.1 m), (rotation -1 rad, travel 0.1 m)
+    tick = 0
+    seen: dict[tuple[int, str], int] = {}
+    prev = None
+    for agents in (3, 2):
+        fw.set_param("d3_agents", agents)
+        for ob, side in ((-1.2, "right"), (-2.6, "right"), (1.2, "left"), (2.6, "left"), (0.0, "ahead")):
+            od = 0.1
+            lat = D3_O.index((od + 0.5) * math.sin(ob))
+            assert (lat < 4, lat > 4) == (side == "right", side == "left"), (ob, lat)
+            tick += 1
+            act, exps = step(fw, robot(tick, 4.0, 0.4, od, ob), M.ActRobotMsg)
+            a = round((act.rotation / 1e4 + 1.0) / 0.5) * 3 + round((act.travel / 1e3 - 0.1) / 0.2)
+            want = left_turn if agents == 3 and side == "right" else right_turn
+            assert a == want, (agents, side, a)
+            seen[agents, side] = a
+            if prev is not None:
+                e = exps[0]
+                assert (e.action, e.table_id) == prev, "the record names the executed action and its source agent"
+            prev = (a, 1)  # Q_All = Q2 = 0 < Q1: the obstacle agent is the source in both cases
+    assert seen[3, "right"] != seen[3, "left"] and seen[2, "right"] == seen[2, "left"]

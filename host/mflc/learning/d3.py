@@ -41,6 +41,7 @@ __all__ = [
     "OBSTACLE",
     "decide",
     "goal_reward",
+    "obstacle_on_right",
     "obstacle_reward",
     "recognise",
     "state_of",
@@ -164,11 +165,15 @@ def decide(
     rng: P.Pcg32 | None,
     roulette_floor: int = 1,
     obstacle2_row: Sequence[int] | None = None,
+    action_order: Sequence[int] | None = None,
 ) -> tuple[int, int]:
     """(action, source agent K) as the firmware decides on int16 rows (row n: table n's row at its agent's
     state): Q_All = min over the agents of mask ``agents`` (ties to the lower table), the policy on Q_All.
     ``obstacle2_row``: the obstacle agent's row at the second obstacle, merged after the agent's own row when both
-    agents are (the compound function; a tie goes to the goal agent, K is the obstacle agent either way)."""
+    agents are (the compound function; a tie goes to the goal agent, K is the obstacle agent either way).
+    ``action_order``: the policy sees Q_All in this order (its entry i is action ``action_order[i]``, a
+    permutation that is its own inverse); :meth:`Reference.decide_at` reverses the rotations when the compound
+    function's nearest obstacle is on the right (:func:`obstacle_on_right`)."""
     ids = [n for n in range(len(rows)) if agents & (1 << n)]
     merged = [(rows[n], n) for n in ids]
     if obstacle2_row is not None and len(ids) == 2:
@@ -183,12 +188,15 @@ def decide(
                 q, k = int(row[a]), n
         q_all.append(q)
         k_of.append(k)
+    order = list(range(na)) if action_order is None else list(action_order)
+    seen = [q_all[order[i]] for i in range(na)]
     if policy == "greedy" or rng is None:
-        act = P.greedy(q_all)
+        pick = P.greedy(seen)
     elif policy == "epsilon":
-        act, _ = P.epsilon_greedy(rng, q_all, epsilon)
+        pick, _ = P.epsilon_greedy(rng, seen, epsilon)
     else:
-        act = P.roulette(rng, q_all, roulette_floor)
+        pick = P.roulette(rng, seen, roulette_floor)
+    act = order[pick]
     return act, k_of[act]
 
 
@@ -289,6 +297,14 @@ def mirror_state(cfg: D3Config, agent: int, s: int) -> int:
     return (s // n) * n + (n - 1 - s % n)
 
 
+def obstacle_on_right(cfg: D3Config, s: int) -> bool:
+    """Whether the obstacle agent's state ``s`` has the obstacle on the right: its lateral index (dims 2 the left
+    offset's, dims 1 the signed distance's) below the axis' centre (design_d3.c: the compound function's ties
+    then turn left, away from it)."""
+    n = cfg.obst.n
+    return (s % n if cfg.state_dims == 2 else s) < n // 2
+
+
 def mirror_action(cfg: D3Config, a: int) -> int:
     """The action of the mirrored situation: the rotation's sign reversed, the same travel."""
     nt = cfg.travel.n
@@ -364,7 +380,21 @@ class Reference:
         rows = [quantise(self.q[n][states[n]], FRAC_BITS).tolist() for n in (GOAL, OBSTACLE)]
         s2 = states[2] if len(states) > 2 else None
         row2 = quantise(self.q[OBSTACLE][s2], FRAC_BITS).tolist() if s2 is not None and s2 >= 0 else None
-        return decide(rows, self.agents, self.policy, self.epsilon, self.rng, self.roulette_floor, obstacle2_row=row2)
+        order = None
+        if self.agents & 3 == 3 and obstacle_on_right(self.cfg, states[OBSTACLE]):
+            # the compound function's ties turn away from the nearest obstacle: with it on the right the policy
+            # sees the rotations reversed (design_d3.c), as the mirror image of the obstacle on the left
+            order = [mirror_action(self.cfg, a) for a in range(self.cfg.n_actions)]
+        return decide(
+            rows,
+            self.agents,
+            self.policy,
+            self.epsilon,
+            self.rng,
+            self.roulette_floor,
+            obstacle2_row=row2,
+            action_order=order,
+        )
 
     def learn(self, agent: int, s: int, a: int, reward: float, s_next: int | None) -> float:
         updates(self.cfg, agent, self.q[agent], s, a, reward, s_next)
