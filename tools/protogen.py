@@ -281,11 +281,13 @@ def gen_c_header(proto: dict, enums: dict, msgs: list[Message], shash: int) -> s
     w(f"#define MFLC_PARAM_COUNT {len(proto['params'])}u\n")
     if max(q["id"] for q in proto["params"]) > 255:
         raise SystemExit("protogen: parameter ids must be below 256 (firmware images keep them in a byte)")
-    w("/* Firmware images (MFLC_CODEC_FIRMWARE) keep the id in a byte and pack the entry (15 B instead of 16: the")
-    w("   table is 1.5 KB of a 32 KiB image; the Cortex-M4 loads the unaligned words itself). */")
+    w("/* Firmware images (MFLC_CODEC_FIRMWARE) keep the id in a byte, the type and the IDLE flag in another, and pack")
+    w("   the entry (14 B instead of 16: the table is 1.4 KB of a 32 KiB image; the Cortex-M4 loads the unaligned words")
+    w("   itself). */")
     w("typedef struct {\n    int32_t min, max, def; /* raw values (Q16.16 for MFLC_PARAM_Q16) */\n#ifdef MFLC_CODEC_FIRMWARE\n"
-      "    uint8_t id;\n#else\n    uint16_t id;\n#endif\n    uint8_t type;      /* enum mflc_param_type */\n"
-      "    uint8_t idle_only; /* settable only in mode IDLE */\n#ifndef MFLC_CODEC_FIRMWARE\n"
+      "    uint8_t id;\n    uint8_t type : 7;      /* enum mflc_param_type */\n    uint8_t idle_only : 1; /* settable only in mode IDLE */\n"
+      "#else\n    uint16_t id;\n    uint8_t type;      /* enum mflc_param_type */\n"
+      "    uint8_t idle_only; /* settable only in mode IDLE */\n"
       "    const char *name; /* not in firmware images: they never print it */\n#endif\n}\n#ifdef MFLC_CODEC_FIRMWARE\n"
       "__attribute__((packed))\n#endif\nmflc_param_info_t;\n")
     w("/* All parameters, sorted by id. */")

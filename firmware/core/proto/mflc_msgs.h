@@ -706,18 +706,19 @@ enum mflc_param_type { MFLC_PARAM_I32 = 0, MFLC_PARAM_Q16 = 1, MFLC_PARAM_U32 = 
 #define MFLC_PARAM_D3_O_OFFSET 125u /* D3 obstacle state: the clearance plus this offset [m] before recognition (one obstacle grid step keeps the obstacle's direction at contact, where the centre cell would lose it) */
 #define MFLC_PARAM_COUNT 103u
 
-/* Firmware images (MFLC_CODEC_FIRMWARE) keep the id in a byte and pack the entry (15 B instead of 16: the
-   table is 1.5 KB of a 32 KiB image; the Cortex-M4 loads the unaligned words itself). */
+/* Firmware images (MFLC_CODEC_FIRMWARE) keep the id in a byte, the type and the IDLE flag in another, and pack
+   the entry (14 B instead of 16: the table is 1.4 KB of a 32 KiB image; the Cortex-M4 loads the unaligned words
+   itself). */
 typedef struct {
     int32_t min, max, def; /* raw values (Q16.16 for MFLC_PARAM_Q16) */
 #ifdef MFLC_CODEC_FIRMWARE
     uint8_t id;
+    uint8_t type : 7;      /* enum mflc_param_type */
+    uint8_t idle_only : 1; /* settable only in mode IDLE */
 #else
     uint16_t id;
-#endif
     uint8_t type;      /* enum mflc_param_type */
     uint8_t idle_only; /* settable only in mode IDLE */
-#ifndef MFLC_CODEC_FIRMWARE
     const char *name; /* not in firmware images: they never print it */
 #endif
 }
