@@ -179,7 +179,13 @@ def main(argv: list[str] | None = None) -> int:
     if a.tiebreak:
         from mflc.learning import policy as P
 
-        def decide(rows, agents, policy, epsilon, rng, roulette_floor=1, obstacle2_row=None):  # noqa: ANN001, ANN202
+        def decide(rows, agents, policy, epsilon, rng, roulette_floor=1, obstacle2_row=None,  # noqa: ANN001, ANN202
+                   action_order=None):
+            if action_order is not None:  # the policy sees the rows in this order (Reference.decide_at's tie rule)
+                rows = [[r[i] for i in action_order] for r in rows]
+                obstacle2_row = None if obstacle2_row is None else [obstacle2_row[i] for i in action_order]
+                act, k = decide(rows, agents, policy, epsilon, rng, roulette_floor, obstacle2_row)
+                return action_order[act], k
             if obstacle2_row is not None and agents == 3:
                 rows = [rows[0], [min(int(a), int(b)) for a, b in zip(rows[1], obstacle2_row)]]
             ids = [n for n in range(len(rows)) if agents & (1 << n)]
