@@ -359,3 +359,31 @@ def test_training_through_a_noisy_line_and_a_cut_learns_the_clean_table(native: 
 
 
 NOISE_TRAIN = "corrupt=0.01&drop=0.01&dup=0.01"
+
+
+@pytest.mark.parametrize(
+    ("experiment", "sets"),
+    [
+        # chapter 4: the robot rig (tracker and filter in the loop), the three phases, a short schedule
+        ("d3_compound_robot", ["schedule.goal_episodes=6", "schedule.obstacle_episodes=6", "schedule.eval_tours=2",
+                               "schedule.max_decisions=25"]),
+        # chapter 3.3: the drone rig through its MAVLink vehicle, three sparse tables, two targets
+        ("d2_drone_obstacles", ["schedule.episodes_per_target=3", "arena.targets=[[6.0, 0.0], [-6.0, 0.0]]"]),
+    ],
+)
+def test_the_robot_and_the_drone_through_a_noisy_line_learn_the_clean_tables(native: str, tmp_path, experiment: str,
+                                                                           sets: list[str]) -> None:
+    """The other designs' rigs through the same noisy line: every table the firmware holds at the end (dense for the
+    robot, sparse for the drone) and every trial are the clean run's, bit for bit."""
+    import json
+
+    from mflc.cli import run_training
+
+    clean, rc = run_training(experiment, native, out=tmp_path / "clean", progress=False, quiet=True, overrides=sets)
+    noisy, rn = run_training(experiment, f"faults:{native}?seed=4&{NOISE_TRAIN}", out=tmp_path / "noisy",
+                             progress=False, quiet=True, overrides=sets)
+    assert noisy["faults"]["up.corrupt"] > 0 and noisy["faults"]["down.drop"] > 0 and noisy["link"]["retransmits"] > 0
+    assert noisy["trials"] == clean["trials"] > 0
+    assert len(clean["firmware_tables_crc32"]) >= 2
+    assert noisy["firmware_tables_crc32"] == clean["firmware_tables_crc32"]
+    assert json.loads((rn / "trials.json").read_text()) == json.loads((rc / "trials.json").read_text())
