@@ -587,7 +587,7 @@ static void report_failsafe(app_t *a)
     if (ev & FAILSAFE_EVT_ENTERED) {
         a->failsafes++;
         app_send_text(a, MFLC_SEVERITY_WARNING, APP_EVT_FAILSAFE_ENTERED,
-                      (a->fs.reasons & FAILSAFE_REASON_SILENT) ? "failsafe engaged: link silent (fw clock)"
+                      (a->fs.reasons & FAILSAFE_REASON_SILENT) ? "failsafe engaged: link silent (firmware clock)"
                       : (a->fs.reasons & FAILSAFE_REASON_LINK) ? "failsafe engaged: host link silent"
                                                                 : "failsafe engaged: constraint guard");
         send_heartbeat(a, 0);
