@@ -9,6 +9,7 @@ seeds and targets (figures, not tests):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -29,10 +30,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default=None, help="seeds, e.g. 1-5 (default: the file's)")
     ap.add_argument("--targets", default=None, help="targets by number, e.g. 1-6 (default: all)")
     ap.add_argument("--episodes", type=int, default=None, help="learning episodes per target (default: the file's)")
+    ap.add_argument("--settle", type=int, default=None, help="schedule.settle_episodes (default: the file's)")
     ap.add_argument("--json", default=None, help="write every result here")
     a = ap.parse_args(argv)
     d = designs.load(designs.find_experiment(a.exp))
-    cfg = d.cfg
+    cfg = d.cfg if a.settle is None else dataclasses.replace(d.cfg, settle_episodes=a.settle)
     seeds = _span(a.seeds) if a.seeds else [cfg.seed]
     targets = [t - 1 for t in _span(a.targets)] if a.targets else list(range(len(cfg.targets)))
     plant = rig_factory("drone").plant(d.rig_spec(), seed=0)
@@ -41,18 +43,33 @@ def main(argv: list[str] | None = None) -> int:
         row = []
         for t in targets:
             t0 = time.perf_counter()
-            _, recs = run_reference(cfg, plant, t, seed, first_trial=t * d.per_target, episodes=a.episodes)
+            q, recs = run_reference(cfg, plant, t, seed, first_trial=t * d.per_target, episodes=a.episodes)
             ev = recs[-1]
             learn = [r for r in recs if r["learning"]]
-            res = {"seed": seed, "target": t + 1, "greedy": ev, "learning_reached": sum(r["reached"] for r in learn),
-                   "learning_collisions": sum(r["collision"] for r in learn),
-                   "learning_out_of_range": sum(r["out_of_range"] for r in learn), "wall_s": time.perf_counter() - t0}
+            settled = len(learn) < (cfg.episodes_per_target if a.episodes is None else a.episodes)
+            res = {
+                "seed": seed,
+                "target": t + 1,
+                "greedy": ev,
+                "learning_reached": sum(r["reached"] for r in learn),
+                "learning_collisions": sum(r["collision"] for r in learn),
+                "learning_episodes": len(learn),
+                "settled": settled,
+                "learning_out_of_range": sum(r["out_of_range"] for r in learn),
+                "wall_s": time.perf_counter() - t0,
+                # the sparse records the firmware would hold at the end (rows that differ from the default)
+                "records": max(int((q[i] != cfg.initial_q).any(axis=1).sum()) for i in range(3)),
+            }
             out.append(res)
             row.append(ev["held"] and not ev["collision"] and not ev["out_of_range"])
-            print(f"seed {seed} T{t + 1}: greedy {'held' if row[-1] else 'FAILED'} (time {ev['time_s']}, final "
-                  f"{ev['final_error_m']:.2f} m, collision {ev['collision']}, range {ev['out_of_range']}); learning: "
-                  f"{res['learning_reached']} reached, {res['learning_collisions']} collisions, "
-                  f"{res['learning_out_of_range']} out of range; {res['wall_s']:.0f} s", flush=True)
+            print(
+                f"seed {seed} T{t + 1}: greedy {'held' if row[-1] else 'FAILED'} (time {ev['time_s']}, final "
+                f"{ev['final_error_m']:.2f} m, collision {ev['collision']}, range {ev['out_of_range']}); learning: "
+                f"{res['learning_reached']} reached, {res['learning_collisions']} collisions, "
+                f"{res['learning_out_of_range']} out of range in {len(learn)} episodes{' (settled)' if settled else ''}; {res['records']} records; "
+                f"{res['wall_s']:.0f} s",
+                flush=True,
+            )
         print(f"seed {seed}: {sum(row)}/{len(row)} targets held", flush=True)
     if a.json:
         with open(a.json, "w") as f:

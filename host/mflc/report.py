@@ -115,6 +115,14 @@ def sweep_rows(runs: Path) -> list[str]:
     return lines
 
 
+def _learning_episodes(lw: dict[str, Any]) -> str:
+    """A target's learning episodes, and whether a settling episode ended them (ASSUMPTIONS "D2 drone")."""
+    n = lw.get("episodes")
+    if n is None:
+        return "n/a"
+    return f"{n} (settled)" if lw.get("settled_at_episode") is not None else str(n)
+
+
 def drone_rows(res: list[dict[str, Any]], out: Path) -> list[str]:
     """Chapter 3.3: per target, what the greedy episode after learning did (fig. 3.18's paths), beside the seed."""
     if not res:
@@ -125,11 +133,13 @@ def drone_rows(res: list[dict[str, Any]], out: Path) -> list[str]:
         "The seed reports (3.3.4.1, fig. 3.18) that the final greedy operation reached all six targets, the "
         "direct ones (1-2) smoothly, 3-4 less smoothly, 5-6 bending the path around the obstacle in the way; "
         "it gives no times or counts. Reached: inside the 1 m capture circle, then held within 0.2 m by the PD "
-        'to the end of the 30 s episode (docs/ASSUMPTIONS.md, "D2 drone").',
+        "to the end of the 30 s episode. A target's learning ends early when one of its last greedy episodes on "
+        'fixed knowledge (settling) reaches it (docs/ASSUMPTIONS.md, "D2 drone").',
         "",
         "| run | target | goal [m] | reached and held | time to the circle [s] | path [m] | straight line [m] | "
-        "min. obstacle clearance [m] | collisions | out of range | successes per 50 learning episodes |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "min. obstacle clearance [m] | collisions | out of range | learning episodes | "
+        "successes per 50 learning episodes |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     f = lambda v, fmt: "n/a" if v is None else format(v, fmt)  # noqa: E731
     for s in res:
@@ -140,7 +150,7 @@ def drone_rows(res: list[dict[str, Any]], out: Path) -> list[str]:
                 f"({t['goal'][0]:g}, {t['goal'][1]:g}) | {'yes' if ok else 'no'} | {f(t.get('time_s'), '.2f')} | "
                 f"{f(t.get('path_length_m'), '.1f')} | {f(t.get('straight_line_m'), '.1f')} | "
                 f"{f(t.get('min_obstacle_clearance_m'), '.2f')} | {t.get('collisions')} | "
-                f"{t.get('out_of_range')} | {t['learning']['successes']} |"
+                f"{t.get('out_of_range')} | {_learning_episodes(t['learning'])} | {t['learning']['successes']} |"
             )
     lines.append("")
     for s in res:

@@ -9,8 +9,10 @@
   a table that would overflow its slot stops the run with TableFullError, never a silent loss.
 * Selection parity: the firmware's three draws (roll, pitch, yaw, in that order, epsilon-greedy) are the float
   reference's (mflc.learning.policy: PCG32) for several seeds.
-* Learning: a short schedule (150 episodes, target 1) through the native firmware and on the float reference reaches
-  the goal among the obstacles, more often as it goes on (test_learning_*, test_float_reference_*).
+* Learning: a short schedule (150 episodes, T3) through the native firmware and on the float reference reaches
+  the goal among the obstacles, more often as it goes on, and settles with knowledge whose greedy flight holds it
+  (test_learning_*, test_float_reference_*); settling ends a target's learning at its first greedy episode on fixed
+  knowledge that reaches it, and the evaluation flies that episode again (test_settling_*, test_the_firmware_settles_*).
 """
 
 from __future__ import annotations
@@ -123,8 +125,8 @@ def test_reward_and_rule_are_eq_3_3_to_3_5() -> None:
 
 # ------------------------------------------------------------------------------------------------ MAVLink path
 def _short_run(fw, transport: str, n: int = 4, *sets: str):
-    d, tr = _trainer(fw, f"mavlink.transport='{transport}'", f"schedule.episodes_per_target={n}", *sets,
-                     max_trials=n + 1)
+    d, tr = _trainer(fw, f"mavlink.transport='{transport}'", f"schedule.episodes_per_target={n}",
+                     "schedule.settle_episodes=0", *sets, max_trials=n + 1)  # every episode exploring, learning online
     traces = []
 
     class Trace:
@@ -240,10 +242,10 @@ def short_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
 
 
 def test_learning_reaches_the_first_target(short_run: tuple[Path, str], tmp_path: Path) -> None:
-    """A short schedule (one target, T3, 150 learning episodes) through the native firmware and the MAVLink vehicle:
-    the learning reaches the capture circle among the obstacles, more often as it goes on (lockstep: the same
-    figures on every machine). The greedy episode after it is recorded, not asserted: at this length it does not
-    reliably hold the target (docs/STATUS.md, chapter 3.3)."""
+    """A short schedule (one target, T3, 150 learning episodes of which the last 50 settle) through the native
+    firmware and the MAVLink vehicle: the learning reaches the capture circle among the obstacles, more often as it
+    goes on, and the greedy evaluation on the knowledge it settled with holds the target (lockstep: the same figures
+    on every machine)."""
     out, stdout = short_run
     res = json.loads((out / "results.json").read_text())
     print("\n" + stdout)
@@ -254,6 +256,7 @@ def test_learning_reaches_the_first_target(short_run: tuple[Path, str], tmp_path
     assert lw["first_success_episode"] is not None and lw["first_success_episode"] < 50
     assert max(lw["successes"][1:]) > lw["successes"][0] and sum(lw["successes"]) >= 0.2 * SHORT, lw
     assert isinstance(t["reached"], bool) and t["path_length_m"] > 0 and t["straight_line_m"] == 6.0
+    assert lw["settled_at_episode"] is not None and t["reached"] and t["held"] and t["collisions"] == 0, t
     for f in ("paths.png", "trace_target1.png", "windows.png", "greedy_traces.json", "firmware_table_2.npy"):
         assert (out / f).stat().st_size > 0, f
     for k in ("0", "1", "2"):
@@ -341,10 +344,56 @@ def test_float_reference_reaches_the_same_target() -> None:
     q, recs = L.run_reference(d.cfg, plant, 0, d.seed)
     learn = [r["reached"] for r in recs if r["learning"]]
     wins = [sum(learn[i:i + 50]) for i in range(0, len(learn), 50)]
-    assert q.shape == (3, 11 ** 4, 11) and len(learn) == SHORT and not recs[-1]["learning"]
+    assert q.shape == (3, 11 ** 4, 11) and len(learn) <= SHORT and not recs[-1]["learning"] and recs[-1]["held"]
     assert learn.index(True) < 50 and max(wins[1:]) > wins[0] and sum(wins) >= 0.2 * SHORT, wins
     # dense tables, but only the visited rows differ from 0: the firmware's sparse form holds them all
     assert max(int(np.count_nonzero(np.any(q[t] != 0, axis=1))) for t in range(3)) <= 16384 // 28
+
+
+# Settling (schedule.settle_episodes, ASSUMPTIONS "D2 drone"): T3 with 40 learning episodes of which the last 20
+# settle; on seed 33 the reference's and the firmware's learning both settle inside those 20 (lockstep: every machine)
+SETTLE = ("arena.targets=[[-6.0, 0.0]]", "schedule.episodes_per_target=40", "schedule.settle_episodes=20")
+
+
+def _settled(learn: list[dict], ev: dict, settle_from: int) -> int:
+    """The checks shared by the reference and the firmware: the learning ended at the first settling episode that
+    reached, and the greedy evaluation on the knowledge it left flew that episode again, to the hold."""
+    last = len(learn) - 1
+    assert settle_from <= last < 40, f"no settling episode reached the target ({len(learn)} learning episodes)"
+    assert learn[last]["reached"] and not any(r["reached"] for r in learn[settle_from:last])
+    assert ev["reached"] and ev["held"] and not ev["collision"] and not ev["out_of_range"]
+    assert ev["time_s"] == learn[last]["time_s"]  # the same flight: the knowledge was not changed by it
+    return last
+
+
+def test_settling_ends_the_learning_and_the_evaluation_flies_it_again() -> None:
+    """The float reference: the settling episodes choose greedily on fixed knowledge, a failed one is learned after
+    it (its steps in order: the knowledge changes), the first that reaches ends the target's learning unchanged."""
+    from mflc.rig import rig_factory
+
+    d = designs.load(EXP, overrides=list(SETTLE))
+    plant = rig_factory("drone").plant(d.rig_spec(), seed=0)
+    q, recs = L.run_reference(d.cfg, plant, 0, d.seed)
+    learn = [r for r in recs if r["learning"]]
+    last = _settled(learn, recs[-1], 20)
+    assert recs[-1]["episode"] == 40 and len(recs) == last + 2
+    # without settling the same schedule's last greedy episode is another flight (the knowledge moves on)
+    d0 = designs.load(EXP, overrides=[*SETTLE[:2], "schedule.settle_episodes=0"])
+    q0, recs0 = L.run_reference(d0.cfg, plant, 0, d0.seed)
+    assert len(recs0) == 41 and not np.array_equal(q, q0)
+
+
+def test_the_firmware_settles_as_the_reference_does(tmp_path: Path) -> None:
+    """The same settling through the native firmware: the trial after the settling success is the evaluation, which
+    holds the target on the same flight; the firmware ends with the host's knowledge (the run's CRC check)."""
+    need(build_dir("native") / "mflc_fw", "native firmware")
+    res = _train(tmp_path / "settle", "native", *SETTLE)
+    t = res["targets"][0]
+    trials = json.loads((tmp_path / "settle" / "trials.json").read_text())
+    learn = [r for r in trials if r["learning"]]
+    last = _settled(learn, trials[-1], 20)
+    assert t["learning"]["settled_at_episode"] == last and t["learning"]["episodes"] == last + 1
+    assert trials[-1]["k"] == 40 and res["trials"] == last + 2 and t["reached"] and t["held"]
 
 
 def _train(out: Path, firmware: str, *sets: str) -> dict:
@@ -357,10 +406,11 @@ def _train(out: Path, firmware: str, *sets: str) -> dict:
 
 @pytest.mark.qemu
 def test_qemu_image_learns_the_same_tables_bit_for_bit(tmp_path: Path) -> None:
-    """A shortened schedule (2 targets x 3 learning episodes + 1 greedy) natively and on the STM32F405 image."""
+    """A shortened schedule (2 targets x 3 learning episodes, the last settling, + 1 greedy) natively and on the
+    STM32F405 image."""
     need(build_dir("native") / "mflc_fw", "native firmware")
     need(build_dir("stm32") / "mflc_fw.elf", "STM32F405 image")
-    sets = ("arena.targets=[[6.0, 0.0], [-6.0, 6.0]]", "schedule.episodes_per_target=3")
+    sets = ("arena.targets=[[6.0, 0.0], [-6.0, 6.0]]", "schedule.episodes_per_target=3", "schedule.settle_episodes=1")
     a = _train(tmp_path / "nat", "native", *sets)
     b = _train(tmp_path / "qemu", "qemu", *sets)
     assert a["trials"] == b["trials"] == 8 and a["updates"] == b["updates"] > 0

@@ -368,7 +368,9 @@ NOISE_TRAIN = "corrupt=0.01&drop=0.01&dup=0.01"
         ("d3_compound_robot", ["schedule.goal_episodes=6", "schedule.obstacle_episodes=6", "schedule.eval_tours=2",
                                "schedule.max_decisions=25"]),
         # chapter 3.3: the drone rig through its MAVLink vehicle, three sparse tables, two targets
-        ("d2_drone_obstacles", ["schedule.episodes_per_target=3", "arena.targets=[[6.0, 0.0], [-6.0, 0.0]]"]),
+        # (the last episode of each settles: a failed one is learned after it and the tables pushed whole)
+        ("d2_drone_obstacles", ["schedule.episodes_per_target=3", "schedule.settle_episodes=1",
+                                "arena.targets=[[6.0, 0.0], [-6.0, 0.0]]"]),
     ],
 )
 def test_the_robot_and_the_drone_through_a_noisy_line_learn_the_clean_tables(native: str, tmp_path, experiment: str,

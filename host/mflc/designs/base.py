@@ -206,6 +206,11 @@ class Design(ABC):
     def plan(self, k: int, prog: Progress) -> TrialPlan:
         """How trial k runs."""
 
+    def next_trial(self, k: int, prog: Progress) -> int:
+        """The trial that follows trial k once its record is stored (default k + 1; a design whose learning may
+        end early skips the rest of a phase)."""
+        return k + 1
+
     #: True: every trial starts with a plant reset and EPISODE start (episodes); False: trials follow each
     #: other on the running plant (the firmware initialises between them) unless the rig needs a reset
     restarts_each_trial: ClassVar[bool] = True

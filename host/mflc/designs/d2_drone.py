@@ -70,6 +70,7 @@ _SCHEMA: X.Schema = [
     ("decision.renew_s", "renew_s", "num", _pos, "must be > 0"),
     ("schedule.episodes_per_target", "episodes_per_target", "int", _nonneg, "must be >= 0"),
     ("schedule.eval_episodes", "eval_episodes", "int", _nonneg, "must be >= 0"),
+    ("schedule.settle_episodes", "settle_episodes", "int", _nonneg, "must be >= 0"),
     ("schedule.episode_time_s", "episode_time_s", "num", _pos, "must be > 0"),
     ("schedule.end_at_capture", "end_at_capture", "bool", None, ""),
     ("arena.start", "start", "pair_any", None, ""),
@@ -89,7 +90,7 @@ _SCHEMA: X.Schema = [
     ("mavlink.out", "mavlink_out", "str", None, ""),
 ]
 #: where the vehicle streams MAVLink for a ground station when the file does not say (QGroundControl's port)
-_OPTIONAL = {"mavlink.out": "udpout:127.0.0.1:14550"}
+_OPTIONAL = {"mavlink.out": "udpout:127.0.0.1:14550", "schedule.settle_episodes": 0}
 
 
 def parse_d2_drone(doc: dict[str, Any], where: str = "<experiment>") -> D2DroneConfig:
@@ -138,6 +139,9 @@ class D2Drone(Design):
         self.per_target = cfg.episodes_per_target + cfg.eval_episodes
         self.n_op = int(round(cfg.episode_time_s / 0.01))
         self.current = 0
+        self._push_next = False  # a settling episode's updates were learned after it: push before the next
+        self._settling = False
+        self._deferred: list[tuple[int, int, int, float, int | None]] = []
         self.eval_traces: dict[int, list[tuple[float, ...]]] = {}
         self._hash = disc_hash(list(cfg.axes), [cfg.angle], ORDER_CENTRE_OUT)
         self.body_radius_m = float(cfg.plant_overrides.get("body_radius_m", BODY_RADIUS_M))
@@ -200,19 +204,35 @@ class D2Drone(Design):
     def _where(self, k: int) -> tuple[int, int]:
         return k // self.per_target, k % self.per_target
 
+    @property
+    def settle_from(self) -> int:
+        """The episode (of a target's) from which the learning episodes choose with ``eval_policy``."""
+        c = self.cfg
+        return c.episodes_per_target - min(c.settle_episodes, c.episodes_per_target)
+
+    def next_trial(self, k: int, prog: Progress) -> int:
+        """After a settling episode that reached the target the target's learning is over: its evaluation next."""
+        t, j = self._where(k)
+        last = prog.trials[-1] if prog.trials else None
+        settled = last is not None and last["k"] == k and last["learning"] and last["reached"]
+        if settled and self.settle_from <= j < self.cfg.episodes_per_target:
+            return t * self.per_target + self.cfg.episodes_per_target
+        return k + 1
+
     def plan(self, k: int, prog: Progress) -> TrialPlan:
         c = self.cfg
         t, j = self._where(k)
         learning = j < c.episodes_per_target
         new_target = t != self.current
         self.current = t
+        push, self._push_next = new_target or self._push_next, False
         return TrialPlan(
-            c.policy if learning else c.eval_policy,
+            c.policy if j < self.settle_from else c.eval_policy,
             c.epsilon,
             target=c.targets[t],
             learn=learning,
             reset_options={"position": list(c.start), "altitude_m": c.altitude_m},
-            push_tables=new_target,
+            push_tables=push,
         )
 
     # ------------------------------------------------------------------ a trial
@@ -229,6 +249,9 @@ class D2Drone(Design):
         self._decisions = 0
         self._reward = 0.0
         self._pending: dict[int, tuple[int, int, float]] = {}
+        _, j = self._where(k)
+        self._settling = plan.learn and j >= self.settle_from
+        self._deferred = []
         self._t0 = prog.sim_time_s
 
     def on_tick(self, tick: Tick, prog: Progress) -> None:
@@ -278,10 +301,22 @@ class D2Drone(Design):
             self._reward += rew
         if not learn:
             return ()
-        q = self.q[self.current, e.table_id]
-        s, a = int(e.state), int(e.action)
-        q_update(c, q, s, a, rew, None if terminal else int(e.next_state))
-        return ((int(e.table_id), s, a),)
+        step = (int(e.table_id), int(e.state), int(e.action), rew, None if terminal else int(e.next_state))
+        if self._settling:
+            # a settling episode flies the knowledge as it was: its steps are learned after it, in order, and
+            # only when it did not reach the target (then the same updates as online; else none, and it settles)
+            self._deferred.append(step)
+            if not (terminal and e.table_id == 2):
+                return ()
+            todo, self._deferred = self._deferred, []
+            if e.events & _SUCCESS and self._event is None:
+                return ()
+            for tid, s, a, rw, nxt in todo:
+                q_update(c, self.q[self.current, tid], s, a, rw, nxt)
+            self._push_next = True  # a whole episode's updates at once: the firmware gets the tables pushed
+            return ()
+        q_update(c, self.q[self.current, step[0]], step[1], step[2], rew, step[4])
+        return ((step[0], step[1], step[2]),)
 
     def _outcome(self) -> dict[str, Any]:
         c = self.cfg
@@ -356,6 +391,11 @@ class D2Drone(Design):
                 "collisions": [sum(r["collision"] for r in w) for w in wins],
                 "out_of_range": [sum(r["out_of_range"] for r in w) for w in wins],
                 "first_success_episode": next((i for i, r in enumerate(learn) if r["reached"]), None),
+                "episodes": len(learn),
+                # the settling episode whose greedy choice reached the target (the learning ended there), or None
+                "settled_at_episode": next(
+                    (i for i, r in enumerate(learn) if i >= self.settle_from and r["reached"]), None
+                ),
             }
             targets.append(entry)
         reached = [t for t in targets if t["reached"] and t["held"]]

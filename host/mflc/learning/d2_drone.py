@@ -68,6 +68,9 @@ class D2DroneConfig:
     thrust: float
     transport: str
     mavlink_out: str = "udpout:127.0.0.1:14550"
+    #: the last of ``episodes_per_target`` learning episodes that choose with ``eval_policy`` and still learn;
+    #: the first of them that reaches the target ends the target's learning (docs/ASSUMPTIONS.md, "D2 drone")
+    settle_episodes: int = 0
     plant_overrides: dict[str, Any] = field(default_factory=dict)
     sensors: dict[str, Any] = field(default_factory=dict)
 
@@ -158,6 +161,26 @@ def check_geometry(cfg: D2DroneConfig, where: str, body_radius_m: float) -> None
 
 
 # ---------------------------------------------------------------------------------------------- the float reference
+_Step = tuple[int, int, int, float, int | None]  # knowledge, s, a, reward, s' (None: the trajectory ended)
+
+
+def _learn_step(
+    cfg: D2DroneConfig,
+    q: np.ndarray,
+    deferred: list[_Step] | None,
+    t: int,
+    s: int,
+    a: int,
+    rew: float,
+    s_next: int | None,
+) -> None:
+    """One knowledge's update now, or kept in ``deferred`` (a settling episode) to be applied after the episode."""
+    if deferred is not None:
+        deferred.append((t, s, a, rew, s_next))
+    else:
+        q_update(cfg, q[t], s, a, rew, s_next)
+
+
 def run_reference(
     cfg: D2DroneConfig,
     plant: Any,
@@ -187,10 +210,13 @@ def run_reference(
     lim = cfg.max_angle_rad
     radius = float(plant.params.body_radius_m)
     records = []
-    for j in range(n_eps + cfg.eval_episodes):
+    settle_from = n_eps - min(cfg.settle_episodes, n_eps)
+    j = -1
+    while j + 1 < n_eps + cfg.eval_episodes:
+        j += 1
         learning = j < n_eps
         rng = mode_rng(trial_seed(seed, first_trial + j))
-        pol = cfg.policy if learning else cfg.eval_policy
+        pol = cfg.policy if j < settle_from else cfg.eval_policy
         plant.reset(options={"position": list(cfg.start), "altitude_m": cfg.altitude_m})
         att = (0.0, 0.0, 0.0)
         prev: tuple[int, list[int], float] | None = None
@@ -198,6 +224,9 @@ def run_reference(
         since = renew
         started = False
         event = None
+        settling = learning and j >= settle_from
+        # a settling episode's steps are learned after it, only if it did not reach the target
+        deferred: list[_Step] | None = [] if settling else None
         for k in range(n_ticks):
             x, y = round(plant.x * 1000) / 1000, round(plant.y * 1000) / 1000
             vx, vy = round(plant.vx * 1000) / 1000, round(plant.vy * 1000) / 1000
@@ -208,7 +237,7 @@ def run_reference(
                     captured_at = k + 1
                     if prev is not None and learning:
                         for t in range(3):
-                            q_update(cfg, q[t], prev[0], prev[1][t], reward(cfg, prev[2], d), None)
+                            _learn_step(cfg, q, deferred, t, prev[0], prev[1][t], reward(cfg, prev[2], d), None)
                     prev = None
                     if learning and cfg.end_at_capture:
                         break
@@ -230,7 +259,7 @@ def run_reference(
                         acts.append(roulette(rng, row, 1))
                 if prev is not None and learning:
                     for t in range(3):
-                        q_update(cfg, q[t], prev[0], prev[1][t], reward(cfg, prev[2], d), s)
+                        _learn_step(cfg, q, deferred, t, prev[0], prev[1][t], reward(cfg, prev[2], d), s)
                 prev = (s, acts, d)
                 att = tuple(max(-lim, min(lim, cfg.action_angle(a))) for a in acts)  # type: ignore[assignment]
             since += 1
@@ -243,7 +272,9 @@ def run_reference(
                 break
         if prev is not None and learning:
             for t in range(3):
-                q_update(cfg, q[t], prev[0], prev[1][t], cfg.reward_fail if event else cfg.reward_timeout, None)
+                _learn_step(
+                    cfg, q, deferred, t, prev[0], prev[1][t], cfg.reward_fail if event else cfg.reward_timeout, None
+                )
         final = math.hypot(tx - plant.x, ty - plant.y)
         rec = {
             "episode": j,
@@ -258,4 +289,9 @@ def run_reference(
         records.append(rec)
         if on_episode is not None:
             on_episode(rec)
+        if settling and rec["reached"]:
+            j = n_eps - 1  # settled: the greedy choice reaches the target, the evaluation comes next
+        elif deferred:
+            for t, s_, a_, rew_, nxt in deferred:
+                q_update(cfg, q[t], s_, a_, rew_, nxt)
     return q, records

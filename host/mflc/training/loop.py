@@ -474,7 +474,7 @@ class Trainer:
                 log.debug("%s: trial %d ended: %s", d.name, k, rec.get("reason", rec.get("success")))
                 for c in self.callbacks:
                     c.on_trial(self, rec)
-                k += 1
+                k = d.next_trial(k, prog)
                 prog.trial = k
                 if n_total is not None and k >= n_total:
                     return
