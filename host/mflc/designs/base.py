@@ -152,6 +152,9 @@ class Design(ABC):
     def __init__(self, cfg: Any, seed: int) -> None:
         self.cfg = cfg
         self.seed = seed
+        #: set when the design changed its knowledge other than by the updates :meth:`learn` returns (a D2 drone
+        #: settling episode's steps, learned after it): the loop pushes the tables when the trial ends
+        self.push_pending = False
         #: the reward of the last record learned from (for monitors; NaN until the first)
         self.last_reward = float("nan")
 

@@ -139,7 +139,6 @@ class D2Drone(Design):
         self.per_target = cfg.episodes_per_target + cfg.eval_episodes
         self.n_op = int(round(cfg.episode_time_s / 0.01))
         self.current = 0
-        self._push_next = False  # a settling episode's updates were learned after it: push before the next
         self._settling = False
         self._deferred: list[tuple[int, int, int, float, int | None]] = []
         self.eval_traces: dict[int, list[tuple[float, ...]]] = {}
@@ -225,14 +224,13 @@ class D2Drone(Design):
         learning = j < c.episodes_per_target
         new_target = t != self.current
         self.current = t
-        push, self._push_next = new_target or self._push_next, False
         return TrialPlan(
             c.policy if j < self.settle_from else c.eval_policy,
             c.epsilon,
             target=c.targets[t],
             learn=learning,
             reset_options={"position": list(c.start), "altitude_m": c.altitude_m},
-            push_tables=push,
+            push_tables=new_target,
         )
 
     # ------------------------------------------------------------------ a trial
@@ -313,7 +311,7 @@ class D2Drone(Design):
                 return ()
             for tid, s, a, rw, nxt in todo:
                 q_update(c, self.q[self.current, tid], s, a, rw, nxt)
-            self._push_next = True  # a whole episode's updates at once: the firmware gets the tables pushed
+            self.push_pending = True  # a whole episode's updates at once: the loop pushes the tables
             return ()
         q_update(c, self.q[self.current, step[0]], step[1], step[2], rew, step[4])
         return ((step[0], step[1], step[2]),)

@@ -25,9 +25,15 @@ class CheckpointCallback(Callback):
             raise ConfigError("checkpoint interval must be >= 1 trial")
         self.path = path
         self.every = every
+        self._due = every
+
+    def on_start(self, trainer: Trainer) -> None:
+        self._due = (trainer.prog.trial // self.every + 1) * self.every
 
     def on_boundary(self, trainer: Trainer) -> None:
-        if trainer.prog.trial % self.every == 0:
+        # at every multiple of ``every`` trials, or the first boundary past one (a design may skip trials)
+        if trainer.prog.trial >= self._due:
+            self._due = (trainer.prog.trial // self.every + 1) * self.every
             trainer.verify_tables()  # every Q update reached the firmware: its content CRC is the host's
             trainer.save(self.path)
             trainer.push_knowledge()

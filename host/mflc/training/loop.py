@@ -409,6 +409,16 @@ class Trainer:
             self.fw.episode(EPISODE_START, k, plan.target, wait=wait)
         d.begin_trial(k, plan, self.prog)
 
+    def _swap_in_knowledge(self) -> None:
+        """The design changed its knowledge in bulk, not by single-entry updates: the tables go to the firmware
+        now and swap in at one idle tick, so that at the trial boundary (checkpoints verify there) the firmware
+        holds the host's knowledge."""
+        self.design.push_pending = False
+        self.fw.flush()
+        self.fw.set_mode(M.Mode.IDLE)
+        self.push_knowledge(only_if_different=True)
+        self.rig.tick(apply=False)
+
     def _learn(self, exps: list[M.ExperienceMsg], learn: bool) -> M.ExperienceMsg | None:
         """Updates from the tick's records; returns the terminal one, if any."""
         d = self.design
@@ -468,6 +478,8 @@ class Trainer:
                 continue
             since_end = 0
             rec = d.end_trial(k, ended, plan, prog)
+            if d.push_pending:
+                self._swap_in_knowledge()
             if rec is not None:
                 prog.trials.append(rec)
                 d.trial_finished(rec, prog)
