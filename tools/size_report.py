@@ -9,7 +9,7 @@ The default image is the QEMU board's (build/stm32); the real boards' images (bu
 tools/build.sh) are listed beside it. Flash = .text + .rodata + .data initialisers (what is programmed).
 
 Table bytes: dense = n_states * n_actions * 2 (int16 entries); sparse = records * record size, where a
-record is state:u32 | q[n_actions]:i16 padded to 4 bytes (firmware/core/qtable.h), and the record budget
+record is state:u16 (u32 beyond 65,536 states) | q[n_actions]:i16 (firmware/core/qtable.h), and the record budget
 of a slot is APP_SLOT_BYTES / record size. Double-buffered = two slots per table (active + staging).
 """
 
@@ -40,7 +40,7 @@ class Table:
 
     @property
     def record_bytes(self) -> int:
-        return (4 + 2 * self.n_actions + 3) & ~3
+        return (2 if self.n_states <= 0x10000 else 4) + 2 * self.n_actions  # mflc.protocol.sparse.stride
 
     @property
     def dense_bytes(self) -> int:

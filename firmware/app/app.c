@@ -791,7 +791,7 @@ static void on_table_begin(app_t *a, const mflc_table_begin_t *b)
     if (rc == 0) {
         /* the declared size must be what the descriptor implies */
         uint32_t want = b->kind == QTABLE_KIND_DENSE ? 2u * b->n_states * b->n_actions
-                                                      : b->n_records * ((4u + 2u * b->n_actions + 3u) & ~3u);
+                                                      : b->n_records * qtable_sparse_stride(b->n_states, b->n_actions);
         if (want != b->size) {
             qtable_abort(&a->store[b->table_id]);
             rc = MFLC_ERR_DIMS;
@@ -867,7 +867,7 @@ static void on_table_read(app_t *a, const mflc_table_read_t *r)
     qtable_apply_pending(st);
     const qtable_desc_t *d = &st->desc[st->active];
     uint32_t size = d->kind == QTABLE_KIND_DENSE ? 2u * d->n_states * d->n_actions
-                                                 : d->n_records * ((4u + 2u * d->n_actions + 3u) & ~3u);
+                                                 : d->n_records * qtable_sparse_stride(d->n_states, d->n_actions);
     if (r->offset > size || r->length > size - r->offset) {
         send_ack(a, r->seq, MFLC_MSG_TABLE_READ, MFLC_ERROR_RANGE, size);
         return;

@@ -24,7 +24,7 @@
 
 #define APP_MAX_TABLES 3u
 /* Bytes per table slot (two slots per table): holds the D1 table (2,970 B) dense, or a sparse table of
- * 16384 / 28 = 585 records of 11 actions (the drone of D2). */
+ * 16384 / 24 = 682 records of a uint16 state and 11 actions (the drone of D2). */
 #define APP_SLOT_BYTES 16384u
 /* Free-running ticks send the actuator frame first; what the tick sends before it waits here (bytes). */
 #define APP_LATER_BYTES 320u

@@ -15,7 +15,7 @@ void qtable_apply_pending(qtable_store_t *st);
 static uint64_t image_bytes(uint8_t kind, uint32_t n_states, uint16_t n_actions, uint32_t n_records)
 {
     if (kind == QTABLE_KIND_DENSE) return (uint64_t)n_states * n_actions * 2u;
-    return (uint64_t)n_records * qtable_sparse_stride(n_actions);
+    return (uint64_t)n_records * qtable_sparse_stride(n_states, n_actions);
 }
 
 static uint8_t *slot_bytes_ptr(const qtable_store_t *st, uint8_t slot)
@@ -23,19 +23,24 @@ static uint8_t *slot_bytes_ptr(const qtable_store_t *st, uint8_t slot)
     return (uint8_t *)st->cfg.slot[slot];
 }
 
-/* Key of sparse record i in a slot. */
+static uint32_t sparse_stride(const qtable_store_t *st)
+{
+    return qtable_sparse_stride(st->cfg.n_states, st->cfg.n_actions);
+}
+
+/* Key of sparse record i in a slot (little-endian, 2 or 4 bytes). */
 static uint32_t sparse_key(const qtable_store_t *st, uint8_t slot, uint32_t i)
 {
-    uint32_t k;
-    memcpy(&k, slot_bytes_ptr(st, slot) + (size_t)i * qtable_sparse_stride(st->cfg.n_actions), sizeof k);
+    uint32_t k = 0u;
+    memcpy(&k, slot_bytes_ptr(st, slot) + (size_t)i * sparse_stride(st), qtable_sparse_key_bytes(st->cfg.n_states));
     return k;
 }
 
 /* Entries of sparse record i in a slot. */
 static int16_t *sparse_row(const qtable_store_t *st, uint8_t slot, uint32_t i)
 {
-    return (int16_t *)(void *)(slot_bytes_ptr(st, slot) + (size_t)i * qtable_sparse_stride(st->cfg.n_actions) +
-                               4u);
+    return (int16_t *)(void *)(slot_bytes_ptr(st, slot) + (size_t)i * sparse_stride(st) +
+                               qtable_sparse_key_bytes(st->cfg.n_states));
 }
 
 /* Binary search: index of the first record with key >= state; *found tells equality. */
@@ -62,7 +67,7 @@ int qtable_init(qtable_store_t *st, const qtable_config_t *cfg)
     }
     if (cfg->kind == QTABLE_KIND_DENSE) {
         if (image_bytes(cfg->kind, cfg->n_states, cfg->n_actions, 0u) > cfg->slot_bytes) return MFLC_ERR_NOSPACE;
-    } else if (cfg->slot_bytes < qtable_sparse_stride(cfg->n_actions)) {
+    } else if (cfg->slot_bytes < qtable_sparse_stride(cfg->n_states, cfg->n_actions)) {
         return MFLC_ERR_NOSPACE;
     }
     memset(st, 0, sizeof *st);
@@ -96,7 +101,7 @@ int qtable_init(qtable_store_t *st, const qtable_config_t *cfg)
 uint32_t qtable_capacity(const qtable_store_t *st)
 {
     if (st->cfg.kind == QTABLE_KIND_DENSE) return st->cfg.n_states;
-    size_t cap = st->cfg.slot_bytes / qtable_sparse_stride(st->cfg.n_actions);
+    size_t cap = st->cfg.slot_bytes / sparse_stride(st);
     return cap > UINT32_MAX ? UINT32_MAX : (uint32_t)cap;
 }
 
@@ -182,20 +187,14 @@ int qtable_missing(const qtable_store_t *st, uint8_t *bitmap_out, size_t bitmap_
     return MFLC_OK;
 }
 
-/* Sparse image well-formedness: ascending keys < n_states, zero padding. */
+/* Sparse image well-formedness: strictly ascending keys < n_states. */
 static bool sparse_valid(const qtable_store_t *st, uint8_t slot)
 {
     const qtable_desc_t *d = &st->desc[slot];
-    uint32_t stride = qtable_sparse_stride(d->n_actions);
-    uint32_t used = 4u + 2u * d->n_actions;
     for (uint32_t i = 0u; i < d->n_records; i++) {
         uint32_t k = sparse_key(st, slot, i);
         if (k >= d->n_states) return false;
         if (i > 0u && k <= sparse_key(st, slot, i - 1u)) return false;
-        const uint8_t *rec = slot_bytes_ptr(st, slot) + (size_t)i * stride;
-        for (uint32_t b = used; b < stride; b++) {
-            if (rec[b] != 0u) return false;
-        }
     }
     return true;
 }
@@ -252,11 +251,10 @@ static int apply_entry(qtable_store_t *st, uint32_t state, uint32_t action, int1
         }
         uint32_t n = d->n_records;
         if (n >= qtable_capacity(st)) return MFLC_ERR_NOSPACE;
-        uint32_t stride = qtable_sparse_stride(d->n_actions);
+        uint32_t stride = sparse_stride(st);
         uint8_t *base = slot_bytes_ptr(st, s);
         memmove(base + (size_t)(i + 1u) * stride, base + (size_t)i * stride, (size_t)(n - i) * stride);
-        memset(base + (size_t)i * stride, 0, stride);
-        memcpy(base + (size_t)i * stride, &state, sizeof state);
+        memcpy(base + (size_t)i * stride, &state, qtable_sparse_key_bytes(st->cfg.n_states)); /* little-endian */
         int16_t *row = sparse_row(st, s, i);
         for (uint32_t a = 0u; a < d->n_actions; a++) row[a] = d->default_value;
         st->desc[s].n_records = n + 1u;

@@ -18,8 +18,10 @@
  *
  *   SPARSE (kind 1): the compact form for state spaces too large to hold dense. n_records records sorted by
  *                    strictly ascending state index; each record is
- *                        uint32 state | int16 q[n_actions] | 0 or 2 zero pad bytes
- *                    i.e. stride = 4 + 2*n_actions rounded up to a multiple of 4. Every state without a
+ *                        state | int16 q[n_actions]
+ *                    where state is a uint16 when n_states <= 65,536 and a uint32 otherwise (little-endian,
+ *                    read with memcpy), with no padding: stride = 2 or 4 + 2*n_actions (the entries stay
+ *                    2-byte aligned in a 4-byte aligned slot). Every state without a
  *                    record reads default_value for all its actions. Lookup is a binary search
  *                    (log2(capacity) probes, <= 10 for 1024 records); a single-entry update to an absent
  *                    state inserts a record (memmove of the tail; MFLC_ERR_NOSPACE when full).
@@ -32,9 +34,9 @@
  * is LOSSLESS: get(s, a) equals the host's dense table for every (s, a), so greedy/epsilon/roulette select
  * exactly as with the dense table and learning is unchanged, as long as the visited rows fit. Quantising
  * entries to int8 or factorising the table per axis would change the values and the learned behaviour;
- * this form does not. Sizes (n_actions = 11 -> stride 28 bytes):
- *     capacity  512 records: 14,336 bytes per slot; 3 tables x 2 slots = 84 KB
- *     capacity  768 records: 21,504 bytes per slot; 3 tables x 2 slots = 126 KB (uses CCM + SRAM)
+ * this form does not. Sizes (14,641 states, n_actions = 11 -> a uint16 key, stride 24 bytes):
+ *     capacity  682 records: 16,384 bytes per slot; 3 tables x 2 slots = 96 KB (the firmware's APP_SLOT_BYTES)
+ *     capacity 1024 records: 24,576 bytes per slot; 3 tables x 2 slots = 144 KB (would need CCM + SRAM)
  * The capacity is the caller's slot size / stride; running out is an error value, never a silent loss.
  *
  * Reception (background, main loop): qtable_begin(desc) validates the descriptor against the store's
@@ -220,10 +222,16 @@ const int16_t *qtable_row(const qtable_store_t *st, uint32_t state);
 /* Identity of the active table. */
 void qtable_identity(const qtable_store_t *st, qtable_identity_t *out);
 
-/* Byte stride of a sparse record for n_actions (4 + 2 n_actions rounded up to 4). */
-static inline uint32_t qtable_sparse_stride(uint32_t n_actions)
+/* Bytes of a sparse record's state key: 2 when every state index fits in a uint16, else 4. */
+static inline uint32_t qtable_sparse_key_bytes(uint32_t n_states)
 {
-    return (4u + 2u * n_actions + 3u) & ~3u;
+    return n_states <= 65536u ? 2u : 4u;
+}
+
+/* Byte stride of a sparse record: its key, then n_actions int16 entries (no padding). */
+static inline uint32_t qtable_sparse_stride(uint32_t n_states, uint32_t n_actions)
+{
+    return qtable_sparse_key_bytes(n_states) + 2u * n_actions;
 }
 
 #endif /* MFLC_QTABLE_H */

@@ -395,13 +395,14 @@ static void test_updates_and_transfers_in_any_order(void)
 }
 
 /* ---- sparse (compact) form: the D2 drone table, 11^4 states x 11 actions ---- */
-enum { SNS = 14641, SNA = 11, STRIDE = 28 };
+enum { SNS = 14641, SNA = 11, KEY = 2, STRIDE = 24 }; /* 14,641 states: a uint16 key, no padding */
 
 static void test_sparse_basics(void)
 {
-    CHECK_EQ(qtable_sparse_stride(SNA), STRIDE);
-    CHECK_EQ(qtable_sparse_stride(9), 24);
-    CHECK_EQ(qtable_sparse_stride(6), 16);
+    CHECK_EQ(qtable_sparse_stride(SNS, SNA), STRIDE);
+    CHECK_EQ(qtable_sparse_stride(65536, 9), 20);
+    CHECK_EQ(qtable_sparse_stride(65537, 9), 22); /* a state index beyond 16 bits: a uint32 key */
+    CHECK_EQ(qtable_sparse_stride(1u << 20, 6), 16);
     static _Alignas(4) int16_t sa[8 * STRIDE / 2], sb[8 * STRIDE / 2];
     qtable_store_t st;
     qtable_config_t c = {2, QTABLE_KIND_SPARSE, 12, SNS, SNA, -100, 0xABCDu, {sa, sb}, sizeof sa};
@@ -441,17 +442,39 @@ static void test_sparse_basics(void)
     CHECK_EQ(st.update_errors, 1);
 }
 
+/* More states than a uint16 key holds: uint32 keys, the same lookups and inserts across the 16-bit boundary. */
+static void test_sparse_wide_keys(void)
+{
+    enum { WNS = 200000, WNA = 3, WSTRIDE = 10 };
+    CHECK_EQ(qtable_sparse_stride(WNS, WNA), WSTRIDE);
+    static _Alignas(4) int16_t sa[6 * WSTRIDE / 2], sb[6 * WSTRIDE / 2];
+    qtable_store_t st;
+    qtable_config_t c = {0, QTABLE_KIND_SPARSE, 12, WNS, WNA, 7, 0u, {sa, sb}, sizeof sa};
+    CHECK_EQ(qtable_init(&st, &c), MFLC_OK);
+    CHECK_EQ(qtable_capacity(&st), 6);
+    const uint32_t keys[6] = {199999, 65536, 65535, 0, 131072, 65537};
+    for (int i = 0; i < 6; i++) CHECK_EQ(qtable_set_entry(&st, keys[i], (uint32_t)i % WNA, (int16_t)(i + 100)), MFLC_OK);
+    int16_t v = 0;
+    for (int i = 0; i < 6; i++) {
+        CHECK_EQ(qtable_get(&st, keys[i], (uint32_t)i % WNA, &v), MFLC_OK);
+        CHECK_EQ(v, i + 100);
+    }
+    CHECK_EQ(qtable_get(&st, 1, 0, &v), MFLC_OK); /* 65537 & 0xFFFF: a truncated key would find this */
+    CHECK_EQ(v, 7);
+    CHECK_EQ(qtable_set_entry(&st, 2, 0, 1), MFLC_ERR_NOSPACE);
+}
+
 /* Build a sparse image of n records with keys k_i, entries e(i, a); returns its size in bytes. */
 static uint32_t make_sparse_image(uint8_t *out, const uint32_t *keys, uint32_t n)
 {
     memset(out, 0, (size_t)n * STRIDE);
     for (uint32_t i = 0; i < n; i++) {
         uint8_t *r = out + i * STRIDE;
-        r[0] = (uint8_t)keys[i]; r[1] = (uint8_t)(keys[i] >> 8); r[2] = (uint8_t)(keys[i] >> 16); r[3] = (uint8_t)(keys[i] >> 24);
+        r[0] = (uint8_t)keys[i]; r[1] = (uint8_t)(keys[i] >> 8);
         for (uint32_t a = 0; a < SNA; a++) {
             uint16_t e = (uint16_t)(int16_t)(int)(i * 100 + a - 300);
-            r[4 + 2 * a] = (uint8_t)e;
-            r[5 + 2 * a] = (uint8_t)(e >> 8);
+            r[KEY + 2 * a] = (uint8_t)e;
+            r[KEY + 1 + 2 * a] = (uint8_t)(e >> 8);
         }
     }
     return n * STRIDE;
@@ -466,7 +489,7 @@ static void test_sparse_transfer(void)
     CHECK_EQ(qtable_init(&st, &c), MFLC_OK);
     const uint32_t keys[20] = {1, 5, 9, 100, 101, 102, 500, 900, 1000, 1200, 2000, 3000, 4000, 5000, 6000, 7000, 8000,
                                9000, 14000, 14640};
-    uint32_t bytes = make_sparse_image(simg, keys, 20); /* 560 bytes */
+    uint32_t bytes = make_sparse_image(simg, keys, 20); /* 480 bytes */
     qtable_desc_t d = {2, QTABLE_KIND_SPARSE, 12, SNS, SNA, -5, 20, 0xABCDu, 1, crc32_compute(simg, bytes)};
     CHECK_EQ(qtable_begin(&st, &d), MFLC_OK);
     CHECK_EQ(send_all(&st, simg, bytes), MFLC_OK);
@@ -494,10 +517,9 @@ static void test_sparse_transfer(void)
     CHECK_EQ(qtable_begin(&st, &du), MFLC_OK);
     CHECK_EQ(send_all(&st, simg, bytes), MFLC_OK);
     CHECK_EQ(qtable_commit(&st), MFLC_ERR_RANGE);
-    /* non-zero pad: refused */
-    const uint32_t ok2[2] = {5, 6};
-    bytes = make_sparse_image(simg, ok2, 2);
-    simg[STRIDE - 1] = 1;
+    /* the same key twice: refused */
+    const uint32_t twice[2] = {6, 6};
+    bytes = make_sparse_image(simg, twice, 2);
     du.crc32 = crc32_compute(simg, bytes);
     CHECK_EQ(qtable_begin(&st, &du), MFLC_OK);
     CHECK_EQ(send_all(&st, simg, bytes), MFLC_OK);
@@ -598,6 +620,7 @@ int main(void)
     RUN_TEST(test_single_entry_updates);
     RUN_TEST(test_updates_and_transfers_in_any_order);
     RUN_TEST(test_sparse_basics);
+    RUN_TEST(test_sparse_wide_keys);
     RUN_TEST(test_sparse_transfer);
     RUN_TEST(test_sparse_equals_dense);
     RUN_TEST(test_random_transfers_never_corrupt);

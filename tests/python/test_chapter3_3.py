@@ -174,7 +174,7 @@ def test_sparse_fill_is_reported_and_the_firmware_holds_the_knowledge(initial_q:
         d, prog, _, _, tr = _short_run(fw, "inproc", 6, f"learning.initial_q={initial_q}")
         fill = prog.extra["sparse_fill"]
         cap = tr.sparse_capacity()
-        assert cap == 16384 // 28  # firmware/app/app.h: APP_SLOT_BYTES / stride of 11 actions
+        assert cap == 16384 // 24 == 682  # firmware/app/app.h: APP_SLOT_BYTES / (a uint16 state + 11 int16 entries)
         dflt = int(quantise(initial_q, 12))
         for t in range(3):
             img = d.table_image(t)
@@ -188,12 +188,16 @@ def test_sparse_fill_is_reported_and_the_firmware_holds_the_knowledge(initial_q:
         fw.close()
 
 
-def test_a_full_sparse_table_stops_the_run_with_a_clear_error() -> None:
+@pytest.mark.parametrize(("settle", "match"), [
+    (0, r"sparse table 0 is full \(3 records of 3\)"),  # an update online that needs a 4th record
+    (20, r"table 0 has \d+ rows that differ from the default, the firmware's sparse slot holds 3 records"),  # a push
+])
+def test_a_full_sparse_table_stops_the_run_with_a_clear_error(settle: int, match: str) -> None:
     fw = _fw()
     try:
-        d, tr = _trainer(fw, "schedule.episodes_per_target=20", max_trials=20)
+        d, tr = _trainer(fw, "schedule.episodes_per_target=20", f"schedule.settle_episodes={settle}", max_trials=20)
         tr.sparse_capacity = lambda: 3  # type: ignore[method-assign]  # a firmware with a 3-record slot
-        with pytest.raises(TableFullError, match=r"sparse table 0 is full \(3 records of 3\)"):
+        with pytest.raises(TableFullError, match=match):
             tr.run()
     finally:
         fw.close()
@@ -347,7 +351,7 @@ def test_float_reference_reaches_the_same_target() -> None:
     assert q.shape == (3, 11 ** 4, 11) and len(learn) <= SHORT and not recs[-1]["learning"] and recs[-1]["held"]
     assert learn.index(True) < 50 and max(wins[1:]) > wins[0] and sum(wins) >= 0.2 * SHORT, wins
     # dense tables, but only the visited rows differ from 0: the firmware's sparse form holds them all
-    assert max(int(np.count_nonzero(np.any(q[t] != 0, axis=1))) for t in range(3)) <= 16384 // 28
+    assert max(int(np.count_nonzero(np.any(q[t] != 0, axis=1))) for t in range(3)) <= 16384 // 24
 
 
 # Settling (schedule.settle_episodes, ASSUMPTIONS "D2 drone"): T3 with 40 learning episodes of which the last 20

@@ -288,9 +288,9 @@ def test_d2_drone_sparse_knowledge_decisions_and_pd(fw):
 def test_d2_drone_sparse_capacity(fw):
     fw.set_param("design", 3)
     h = disc_hash([DR_P, DR_P, DR_P, DR_P], [DR_A], order=1)
-    cap = 16384 // 28
-    assert cap == 585
-    rows = {s * 25: [s % 100] * 11 for s in range(cap)}
+    cap = 16384 // 24  # records of a uint16 state and 11 int16 entries (firmware/core/qtable.h)
+    assert cap == 682
+    rows = {s * 21: [s % 100] * 11 for s in range(cap)}  # spread over the 14,641 states
     st = fw.push_sparse_table(2, rows, n_states=11**4, n_actions=11, version=1, disc_hash=h)
     assert st.state == M.TableState.READY
     rows[14640] = [1] * 11

@@ -34,8 +34,8 @@ def test_every_seed_experiment_fits_double_buffered() -> None:
     assert rows["D2 lean"]["double_buffered_bytes"] == 2 * 2 * 41 * 6 * 2 == 1968
     assert rows["D3 robot"]["double_buffered_bytes"] == 2 * (11 * 15 + 9 * 15) * 2 == 1200
     drone = rows["D2 drone"]["tables"]
-    assert all(t["kind"] == "sparse" and t["record_bytes"] == 28 for t in drone)
-    assert all(t["records_per_slot"] == slot // 28 for t in drone)
+    assert all(t["kind"] == "sparse" and t["record_bytes"] == 24 for t in drone)
+    assert all(t["records_per_slot"] == slot // 24 == 682 for t in drone)
     # a dense drone table could not be held at all: that is why it is sparse
     assert all(t["dense_would_need_double_buffered"] == 2 * 11 ** 4 * 11 * 2 > slot for t in drone)
 

@@ -24,7 +24,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import struct
 import time
 import zlib
 from collections import OrderedDict, deque
@@ -36,6 +35,7 @@ import numpy as np
 from mflc.errors import LinkError, LinkTimeoutError, ProtocolError, SessionLostError, TableError, VersionMismatchError
 from mflc.link.transport import Transport, open_transport
 from mflc.protocol import messages as M
+from mflc.protocol import sparse
 from mflc.protocol.framing import Deframer, cobs_encode, encode_frame, encode_frame_v1
 
 log = logging.getLogger(__name__)
@@ -770,17 +770,15 @@ class FirmwareClient:
         """Transfers a sparse table (kind 1, firmware/core/qtable.h) and commits it.
 
         `rows` maps state index -> its n_actions int16 entries; every other state reads `default_value`.
-        The image is the records `state:u32 | q[n_actions]:i16 | zero pad to 4 bytes`, sorted by state.
+        The image is the records `state:u16 or u32 | q[n_actions]:i16`, sorted by state (mflc.protocol.sparse).
         Returns the final TABLE_STATUS; raises FirmwareRefused (e.g. NOSPACE beyond the slot's capacity).
         """
-        stride = (4 + 2 * n_actions + 3) & ~3
         image: bytearray | bytes = bytearray()
         for s in sorted(rows):
             q = np.asarray(list(rows[s]), dtype="<i2")
             if not 0 <= s < n_states or q.shape != (n_actions,):
                 raise TableError(f"sparse row {s}: state must be in [0, {n_states}) with {n_actions} entries")
-            rec = struct.pack("<I", s) + q.tobytes()
-            image += rec + bytes(stride - len(rec))
+            image += sparse.record(n_states, s, q.tobytes())
         image = bytes(image)
         crc = zlib.crc32(image) & 0xFFFFFFFF
         begin = M.TableBeginMsg(
@@ -816,7 +814,7 @@ class FirmwareClient:
     ) -> np.ndarray:
         """Reads the active sparse table's ``n_records`` records back with TABLE_READ, as the dense int16 table
         [state][action] it stands for (absent states: ``default_value``)."""
-        stride = (4 + 2 * n_actions + 3) & ~3
+        stride = sparse.stride(n_states, n_actions)
         size = n_records * stride
         out = bytearray()
         while len(out) < size:
@@ -828,11 +826,10 @@ class FirmwareClient:
             out += ch.data  # type: ignore[attr-defined]
         dense = np.full((n_states, n_actions), default_value, dtype=np.int16)
         for i in range(n_records):
-            rec = bytes(out[i * stride : (i + 1) * stride])
-            (s,) = struct.unpack_from("<I", rec)
+            s, row = sparse.parse_record(n_states, bytes(out[i * stride : (i + 1) * stride]))
             if s >= n_states:
                 raise TableError(f"sparse record {i}: state {s} beyond the table's {n_states}")
-            dense[s] = np.frombuffer(rec[4 : 4 + 2 * n_actions], dtype="<i2")
+            dense[s] = np.frombuffer(row, dtype="<i2")
         return dense
 
     # -------------------------------------------------------------------------------- lockstep

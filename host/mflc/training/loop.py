@@ -37,6 +37,7 @@ from mflc.errors import ConfigError, MflcError, TableFullError
 from mflc.learning.rules import quantise
 from mflc.link.client import FirmwareClient, FirmwareRefused
 from mflc.protocol import messages as M
+from mflc.protocol import sparse
 from mflc.rig import Rig, Tick, rig_factory
 
 __all__ = ["Callback", "Stop", "Trainer"]
@@ -155,20 +156,17 @@ class Trainer:
         specs = [t for t in self.design.tables if t.sparse]
         if info is None or not specs:
             return None
-        stride = (4 + 2 * specs[0].n_actions + 3) & ~3
-        return int(info.table_capacity) // stride
+        return int(info.table_capacity) // sparse.stride(specs[0].n_states, specs[0].n_actions)
 
     @staticmethod
     def _sparse_crc(image: np.ndarray, states: set[int], n_actions: int) -> int:
         """CRC-32 of the sparse image of ``states``' rows (the firmware's content CRC of that table)."""
-        import struct
         import zlib
 
-        stride = (4 + 2 * n_actions + 3) & ~3
+        n_states = int(image.shape[0])
         crc = 0
         for s in sorted(states):
-            rec = struct.pack("<I", s) + np.ascontiguousarray(image[s], dtype="<i2").tobytes()
-            crc = zlib.crc32(rec + bytes(stride - len(rec)), crc)
+            crc = zlib.crc32(sparse.record(n_states, s, np.ascontiguousarray(image[s], dtype="<i2").tobytes()), crc)
         return crc & 0xFFFFFFFF
 
     def _push_sparse(self, spec: Any, version: int, only_if_different: bool) -> int:
