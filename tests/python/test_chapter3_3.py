@@ -9,10 +9,12 @@
   a table that would overflow its slot stops the run with TableFullError, never a silent loss.
 * Selection parity: the firmware's three draws (roll, pitch, yaw, in that order, epsilon-greedy) are the float
   reference's (mflc.learning.policy: PCG32) for several seeds.
-* Learning: a short schedule (150 episodes, T3) through the native firmware and on the float reference reaches
-  the goal among the obstacles, more often as it goes on, and settles with knowledge whose greedy flight holds it
-  (test_learning_*, test_float_reference_*); settling ends a target's learning at its first greedy episode on fixed
-  knowledge that reaches it, and the evaluation flies that episode again (test_settling_*, test_the_firmware_settles_*).
+* Learning: CI's schedule (six targets, 300 episodes each) through the firmware reaches and holds all six with no
+  collision (test_greedy_evaluation_*), and its knowledge of T3 flown in real time is watched by a MAVLink client;
+  the float reference on a short schedule (150 episodes, T3) reaches the goal, more often as it goes on, and settles
+  with knowledge whose greedy flight holds it (test_float_reference_*); settling ends a target's learning at its
+  first greedy episode on fixed knowledge that reaches it, and the evaluation flies that episode again
+  (test_settling_*, test_the_firmware_settles_*).
 """
 
 from __future__ import annotations
@@ -233,50 +235,57 @@ def test_three_draws_are_the_references(seed: int) -> None:
 
 # ------------------------------------------------------------------------------------------------ learning
 @pytest.fixture(scope="module")
-def short_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
-    """The short schedule (one target, 150 learning episodes + 1 greedy) through the native firmware, once for
-    the tests that read it: (run directory, the CLI's output)."""
+def ci_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """CI's schedule: all six targets, 300 learning episodes each of which the last 50 settle (the file's 500
+    do not fit CI's time; the bench measures them: docs/BENCHMARKS.md, chapter 3.3), through the firmware in
+    process, once for the tests that read it: (run directory, the CLI's output)."""
     need(build_dir("native") / "mflc_fw", "native firmware")
-    out = tmp_path_factory.mktemp("short") / "runs" / "d2_drone_obstacles" / "native"
+    out = tmp_path_factory.mktemp("ci") / "runs" / "d2_drone_obstacles" / "inproc"
     r = subprocess.run([sys.executable, "-m", "mflc.cli", "train", str(EXP), "--out", str(out), "--no-progress",
-                        "--set", f"arena.targets=[{SHORT_TARGET}]", "--set", f"schedule.episodes_per_target={SHORT}"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=1500)
+                        "--firmware", "inproc", "--set", f"schedule.episodes_per_target={CI_EPISODES}"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=3000)
     assert r.returncode == 0, r.stderr[-3000:]
     return out, r.stdout
 
 
-def test_learning_reaches_the_first_target(short_run: tuple[Path, str], tmp_path: Path) -> None:
-    """A short schedule (one target, T3, 150 learning episodes of which the last 50 settle) through the native
-    firmware and the MAVLink vehicle: the learning reaches the capture circle among the obstacles, more often as it
-    goes on, and the greedy evaluation on the knowledge it settled with holds the target (lockstep: the same figures
-    on every machine)."""
-    out, stdout = short_run
+def test_greedy_evaluation_reaches_and_holds_all_six_targets(ci_run: tuple[Path, str], tmp_path: Path) -> None:
+    """The must-show of chapter 3.3 on CI's schedule (seed 33, lockstep: the same figures on every machine): the
+    greedy evaluation through the firmware and the MAVLink vehicle reaches every target among the four cylinders,
+    the PD holds it within 0.2 m, with no collision and never out of range; the learning reached each target more
+    often as it went on, settled, and the run wrote its figures and report section."""
+    out, stdout = ci_run
     res = json.loads((out / "results.json").read_text())
     print("\n" + stdout)
-    t = res["targets"][0]
-    lw = t["learning"]
-    print(f"successes per 50 episodes {lw['successes']}, collisions {lw['collisions']}, "
-          f"out of range {lw['out_of_range']}; greedy: {json.dumps({k: t[k] for k in t if k != 'learning'})}")
-    assert lw["first_success_episode"] is not None and lw["first_success_episode"] < 50
-    assert max(lw["successes"][1:]) > lw["successes"][0] and sum(lw["successes"]) >= 0.2 * SHORT, lw
-    assert isinstance(t["reached"], bool) and t["path_length_m"] > 0 and t["straight_line_m"] == 6.0
-    assert lw["settled_at_episode"] is not None and t["reached"] and t["held"] and t["collisions"] == 0, t
+    for i, t in enumerate(res["targets"]):
+        lw = t["learning"]
+        print(f"T{i + 1} {t['goal']}: reached {t['reached']}, held {t['held']}, {t['time_s']} s, path "
+              f"{t['path_length_m']:.1f} m (straight {t['straight_line_m']:.1f}), clearance "
+              f"{t['min_obstacle_clearance_m']:.2f} m; successes per 50 {lw['successes']}, settled at "
+              f"{lw['settled_at_episode']}")
+    assert res["reached"] == 6 and res["collisions"] == 0 and res["out_of_range"] == 0, res["targets"]
+    for t in res["targets"]:
+        lw = t["learning"]
+        assert t["reached"] and t["held"] and t["final_error_m"] <= 0.2 and t["min_obstacle_clearance_m"] > 0
+        assert t["path_length_m"] >= t["straight_line_m"] > 0
+        assert lw["first_success_episode"] is not None and lw["settled_at_episode"] is not None
+        assert CI_EPISODES - 50 <= lw["settled_at_episode"] < CI_EPISODES and lw["episodes"] == lw["settled_at_episode"] + 1
+        assert max(lw["successes"][1:]) > lw["successes"][0], lw
     for f in ("paths.png", "trace_target1.png", "windows.png", "greedy_traces.json", "firmware_table_2.npy"):
         assert (out / f).stat().st_size > 0, f
     for k in ("0", "1", "2"):
-        assert 0 < res["sparse_fill"][k]["peak_records"] <= res["sparse_fill"][k]["capacity"]
+        assert 0 < res["sparse_fill"][k]["peak_records"] <= res["sparse_fill"][k]["capacity"] == 682
     rep = tmp_path / "REPORT.md"
     r = subprocess.run([sys.executable, "-m", "mflc.cli", "report", "--runs", str(out.parent.parent), "--out", str(rep)],
                        cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     text = rep.read_text()
-    assert "## Chapter 3.3: the drone among obstacles" in text and "| T1 | (-6, 0) |" in text
+    assert "## Chapter 3.3: the drone among obstacles" in text and "| T5 | (-6, 6) | yes |" in text
 
 
 @pytest.mark.mavlink
-def test_learned_knowledge_flown_in_real_time_watched_by_a_mavlink_client(short_run: tuple[Path, str],
+def test_learned_knowledge_flown_in_real_time_watched_by_a_mavlink_client(ci_run: tuple[Path, str],
                                                                           tmp_path: Path) -> None:
-    """The short run's knowledge flown in real time (`mflc eval --realtime 30`: the firmware free-runs on its own
+    """CI's knowledge of T3 flown in real time (`mflc eval --realtime 30`: the firmware free-runs on its own
     100 Hz clock, the built-in vehicle steps on the wall clock) while a pymavlink client, as a ground station
     would, listens where the vehicle streams (`mavlink.out`): it sees the vehicle armed in OFFBOARD and its
     LOCAL_POSITION_NED reaching the target and holding it."""
@@ -284,7 +293,10 @@ def test_learned_knowledge_flown_in_real_time_watched_by_a_mavlink_client(short_
 
     from pymavlink import mavutil
 
-    out, _ = short_run
+    out, _ = ci_run
+    knowledge = tmp_path / "knowledge_t3.npz"  # CI's knowledge of T3 (-6, 0), the third of the six
+    with np.load(out / "knowledge.npz") as k:
+        np.savez(knowledge, q=k["q"][2:3])
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -308,7 +320,7 @@ def test_learned_knowledge_flown_in_real_time_watched_by_a_mavlink_client(short_
     th = threading.Thread(target=watch, daemon=True)
     th.start()
     try:
-        r = subprocess.run([sys.executable, "-m", "mflc.cli", "eval", str(EXP), "--knowledge", str(out / "knowledge.npz"),
+        r = subprocess.run([sys.executable, "-m", "mflc.cli", "eval", str(EXP), "--knowledge", str(knowledge),
                             "--trials", "1", "--realtime", "30", "--out", str(tmp_path / "rt"),
                             "--set", f"arena.targets=[{SHORT_TARGET}]", "--set", f'mavlink.out="udpout:127.0.0.1:{port}"'],
                            cwd=ROOT, capture_output=True, text=True, timeout=300)
@@ -330,6 +342,9 @@ def test_learned_knowledge_flown_in_real_time_watched_by_a_mavlink_client(short_
     assert trial["reached"] and trial["held"] and not trial["collision"]
 
 
+# CI's schedule: 300 learning episodes per target, 250 exploring and 50 settling (the file's: 500). On the float
+# reference seed 33 holds all six targets at this length and 4 of 6 at 150 (docs/STATUS.md, chapter 3.3).
+CI_EPISODES = 300
 SHORT = 150
 # The short schedule flies to the file's T3 (-6, 0): on the float reference (150 episodes, seeds 33 and 1001-1004)
 # its learning reached the target in 43-66 of the episodes on every seed, where T1's 2.5 m gap between the
