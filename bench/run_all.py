@@ -1,6 +1,6 @@
 """Runs every benchmark; each writes bench/results/<name>.json (docs/BENCHMARKS.md explains the figures).
 
-    .venv/bin/python bench/run_all.py            # all (a few minutes)
+    .venv/bin/python bench/run_all.py            # all (about two hours: the seeds' whole schedules included)
     .venv/bin/python bench/run_all.py --quick    # fewer runs and ticks
     .venv/bin/python bench/run_all.py --only insn_per_tick size
 
@@ -41,6 +41,11 @@ BENCHES = {
     "noisy_link": (None, lambda q: ["--skip-chapter2", "--rounds", "5"] if q else []),
     "can_bus": (None, lambda q: ["--ticks", "100", "--runs", "2"] if q else []),
     "can_chapter2": (None, lambda q: ["--trials", "10"] if q else []),
+    "gcs": (None, lambda q: ["--runs", "1"] if q else []),
+    # the seeds' whole schedules: tens of minutes each (--quick: a short part of each)
+    "chapter2_seeds": (None, lambda q: ["--seeds", "2001-2002", "--experiments", "d1_subject2_p8m8"] if q else []),
+    "chapter3_3": (None, lambda q: ["--episodes", "20", "--targets", "2"] if q else ["--firmware", "inproc"]),
+    "chapter4": (None, lambda q: ["--fraction", "0.05"] if q else []),
 }
 
 
