@@ -409,16 +409,19 @@ def _clear_of_boundaries(v: float, ax: Axis, margin: float = 0.01) -> bool:
     return abs(rel - np.floor(rel) - 0.5) > margin
 
 
-def _d3_xy_greedy(fw, seed: int, **params: float):
-    """D3 with the seed's {dX, dY} states, random Q1 (121 x 15) and Q2 (81 x 15) pushed, a greedy episode
-    started on tick 0: (rng, q1, q2)."""
+def _d3_xy_greedy(fw, seed: int, tables=None, **params: float):
+    """D3 with the seed's {dX, dY} states, Q1 (121 x 15) and Q2 (81 x 15) pushed (``tables`` (q1, q2), else random),
+    a greedy episode started on tick 0: (rng, q1, q2)."""
     fw.set_param("design", 4)
     fw.set_param("d3_state_dims", 2)
     for name, value in params.items():
         fw.set_param(name, value)
     rng = np.random.default_rng(seed)
-    q1 = rng.integers(0, 4097, size=(121, 15)).astype(np.int16)
-    q2 = rng.integers(0, 4097, size=(81, 15)).astype(np.int16)
+    if tables is None:
+        q1 = rng.integers(0, 4097, size=(121, 15)).astype(np.int16)
+        q2 = rng.integers(0, 4097, size=(81, 15)).astype(np.int16)
+    else:
+        q1, q2 = tables
     for tid, (t, ax) in enumerate(((q1, D3_G), (q2, D3_O))):
         st = fw.push_table(tid, t, version=1, disc_hash=disc_hash([ax, ax], [D3_ROT, D3_TR]))
         assert st.state == M.TableState.READY
@@ -548,18 +551,9 @@ def test_d3_compound_ties_turn_away_from_the_nearest_obstacle(fw):
     training phase the tie stays with action 0. The record names the action executed and the source agent."""
     import math
 
-    fw.set_param("design", 4)
-    fw.set_param("d3_state_dims", 2)
-    fw.set_param("d3_o_offset", 0.5)
-    rng = np.random.default_rng(21)
-    q1 = rng.integers(1, 4097, size=(121, 15)).astype(np.int16)  # the goal agent has an opinion everywhere
+    q1 = np.random.default_rng(21).integers(1, 4097, size=(121, 15)).astype(np.int16)  # an opinion everywhere
     q2 = np.zeros((81, 15), np.int16)  # the obstacle agent objects equally to every action
-    for tid, (t, ax) in enumerate(((q1, D3_G), (q2, D3_O))):
-        st = fw.push_table(tid, t, version=1, disc_hash=disc_hash([ax, ax], [D3_ROT, D3_TR]))
-        assert st.state == M.TableState.READY
-    step(fw, robot(0, 5, 0.3, 1, -0.5, flags=0), M.ActRobotMsg)
-    fw.set_mode(M.Mode.LOCKSTEP, M.Policy.GREEDY)
-    fw.episode(1, target=(3.0, 2.0))
+    _d3_xy_greedy(fw, 21, (q1, q2), d3_o_offset=0.5)
     left_turn, right_turn = 4 * 3, 0  # (rotation +1 rad, travel 0.1 m), (rotation -1 rad, travel 0.1 m)
     tick = 0
     seen: dict[tuple[int, str], int] = {}
