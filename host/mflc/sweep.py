@@ -168,9 +168,46 @@ def _d2_lean_targets(summary: dict[str, Any]) -> list[Target]:
     return out
 
 
-#: the targets of each design (tests/python/test_chapter2.py, test_chapter3_2.py assert the same on the files'
-#: own seeds)
-TARGETS: dict[str, Callable[[dict[str, Any]], list[Target]]] = {"D1": _d1_targets, "D2_LEAN": _d2_lean_targets}
+def _goal_name(goal: Sequence[float], i: int) -> str:
+    return f"T{i + 1} ({goal[0]:+g}, {goal[1]:+g})"
+
+
+def _d2_drone_targets(summary: dict[str, Any]) -> list[Target]:
+    """Issue 17's figure per target: the greedy evaluation reaches it and the PD holds it, with no collision and
+    inside the range (the "all targets" row is then 6 of 6 with 0 collisions)."""
+    out = []
+    for i, t in enumerate(summary.get("targets", [])):
+
+        def ok(s: dict[str, Any], i: int = i) -> bool:
+            ts = s.get("targets", [])
+            if i >= len(ts):
+                return False
+            r = ts[i]
+            return bool(r.get("reached") and r.get("held")) and r.get("collisions") == 0 and r.get("out_of_range") == 0
+
+        out.append(Target(f"{_goal_name(t['goal'], i)}: reached and held, no collision", ok))
+    return out
+
+
+def _d3_targets(_: dict[str, Any]) -> list[Target]:
+    """Chapter 4's figures on the training map: the final greedy tour reaches every goal, with no collision."""
+    return [
+        Target(
+            "final tour: every goal reached",
+            lambda s: s.get("goals") is not None and s.get("goals_reached") == s.get("goals"),
+        ),
+        Target("final tour: 0 collisions", lambda s: s.get("collisions") == 0),
+    ]
+
+
+#: the targets of each design (tests/python/test_chapter2.py, test_chapter3_2.py, test_chapter3_3.py and
+#: test_chapter4.py assert the same on the files' own seeds)
+TARGETS: dict[str, Callable[[dict[str, Any]], list[Target]]] = {
+    "D1": _d1_targets,
+    "D2_LEAN": _d2_lean_targets,
+    "D2_DRONE": _d2_drone_targets,
+    "D3": _d3_targets,
+}
 
 
 def _figures(s: dict[str, Any]) -> dict[str, float | None]:
@@ -193,6 +230,27 @@ def _figures(s: dict[str, Any]) -> dict[str, float | None]:
             f[f"x_T {t['x_T']:+.1f} stabilise s"] = t.get("stabilise_s")
         f["wall_time_s"] = s.get("wall_time_s")
         return f
+    if s.get("design") == "D2_DRONE":
+        f = {
+            "targets reached and held": s.get("reached"),
+            "collisions": s.get("collisions"),
+            "out of range": s.get("out_of_range"),
+        }
+        for i, t in enumerate(s.get("targets", [])):
+            name = _goal_name(t["goal"], i)
+            f[f"{name} time to 1 m s"] = t.get("time_s")
+            f[f"{name} path m"] = t.get("path_length_m")
+            f[f"{name} clearance m"] = t.get("min_obstacle_clearance_m")
+        peaks = [x.get("peak_records") for x in (s.get("sparse_fill") or {}).values()]
+        f["sparse peak records"] = max((v for v in peaks if v is not None), default=None)
+        f["trials"] = s.get("trials")
+        f["wall_time_s"] = s.get("wall_time_s")
+        return f
+    if s.get("design") == "D3":
+        return {
+            k: s.get(k)
+            for k in ("goals_reached", "collisions", "path_length_m", "min_clearance_m", "trials", "wall_time_s")
+        }
     return {"trials": s.get("trials"), "wall_time_s": s.get("wall_time_s")}
 
 

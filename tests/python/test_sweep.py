@@ -149,3 +149,38 @@ def test_report_includes_the_robustness_table(tmp_path: Path) -> None:
     md = write_report(tmp_path, tmp_path / "REPORT.md").read_text()
     assert "## Robustness over seeds" in md and "`mflc sweep d1_subject2_p8m8 --seeds 1-2`" in md
     assert "| 0 greedy constraint violations | 1 / 2 | 1 |" in md
+
+
+def _drone(seed: int, fates: list[tuple[bool, int, int]]) -> dict:
+    """A D2 drone summary whose target i ends as fates[i] = (reached and held, collisions, out of range)."""
+    targets = [{"goal": [6.0, float(2 * i)], "reached": ok, "held": ok, "collisions": c, "out_of_range": o,
+                "time_s": 3.0 + i if ok else None, "path_length_m": 8.0, "min_obstacle_clearance_m": 0.5}
+               for i, (ok, c, o) in enumerate(fates)]
+    return {"experiment": "drone", "design": "D2_DRONE", "seed": seed, "targets": targets,
+            "reached": sum(f[0] for f in fates), "collisions": sum(f[1] for f in fates),
+            "out_of_range": sum(f[2] for f in fates), "trials": 12, "wall_time_s": 1.0,
+            "sparse_fill": {"0": {"records": 40, "peak_records": 40 + seed, "capacity": 682}}}
+
+
+def test_robustness_of_the_drone_counts_targets_reached_held_and_clear() -> None:
+    good = (True, 0, 0)
+    runs = [_drone(1, [good, good]), _drone(2, [good, (False, 1, 0)]), _drone(3, [(False, 0, 1), good]),
+            _drone(4, [good, good])]
+    t = robustness(runs)["drone"]
+    names = list(t["passing"])
+    assert names == ["T1 (+6, +0): reached and held, no collision", "T2 (+6, +2): reached and held, no collision"]
+    assert t["passing"][names[0]] == [1, 2, 4] and t["passing"][names[1]] == [1, 3, 4]
+    assert t["passing_all"] == [1, 4]
+    assert t["figures"]["collisions"]["max"] == 1 and t["figures"]["sparse peak records"]["max"] == 44
+    assert t["figures"]["T2 (+6, +2) time to 1 m s"]["n"] == 3  # a target not reached has no time
+
+
+def test_robustness_of_the_robot_counts_whole_tours_without_collision() -> None:
+    def d3(seed: int, reached: int, coll: int) -> dict:
+        return {"experiment": "robot", "design": "D3", "seed": seed, "goals": 5, "goals_reached": reached,
+                "collisions": coll, "path_length_m": 27.0, "min_clearance_m": 0.4, "trials": 9, "wall_time_s": 2.0}
+
+    t = robustness([d3(1, 5, 0), d3(2, 4, 0), d3(3, 5, 1)])["robot"]
+    assert t["passing"] == {"final tour: every goal reached": [1, 3], "final tour: 0 collisions": [1, 2]}
+    assert t["passing_all"] == [1]
+    assert t["figures"]["goals_reached"]["median"] == 5.0
