@@ -300,6 +300,7 @@ def robustness_markdown(doc: dict[str, Any]) -> list[str]:
         "",
         f"Sweep of {len(doc['tasks'])} runs (`{doc['command']}`), firmware {doc['firmware']}, "
         f"{doc['wall_time_s']:.0f} s wall on {doc['workers']} Ray workers"
+        + (f" of the cluster at {doc['cluster']}" if doc.get("cluster", "local") != "local" else "")
         + (f", {doc['retries']} task(s) retried" if doc.get("retries") else "")
         + ".",
         "",
@@ -375,7 +376,7 @@ def _init_ray(address: str | None, workers: int | None) -> Any:
             ray.init(**kw)
             break
         except ConnectionError as e:
-            raise MflcError(f"--address {address}: no Ray cluster there ({e})") from e
+            raise MflcError(f"--address {address}: cannot join a Ray cluster there ({e})") from e
         except Exception as e:  # noqa: BLE001 - Ray raises a bare Exception when its node starts too slowly
             ray.shutdown()
             if attempt == 2 or address is not None or "timed out during startup" not in str(e):
@@ -431,6 +432,7 @@ def run_sweep(
             tasks,
             experiments,
             seeds,
+            address=address,
             runner=runner,
             open_design=open_design,
             firmware=firmware,
@@ -461,6 +463,7 @@ def _sweep(
     experiments: Sequence[str],
     seeds: Sequence[int],
     *,
+    address: str | None,
     runner: Callable[..., Any],
     open_design: Callable[..., Any],
     firmware: str,
@@ -544,6 +547,7 @@ def _sweep(
         "trials": trials,
         "overrides": list(overrides),
         "workers": n_workers,
+        "cluster": address or "local",
         "wall_time_s": wall,
         "retries": retries,
         "tasks": [

@@ -1,5 +1,6 @@
 """Seed sweeps on Ray (mflc sweep): 2 experiments x 4 seeds on a local Ray of 2 workers, one worker killed
-mid-task, the task retried with the identical result; the robustness table; bad seed specifications.
+mid-task, the task retried with the identical result; a running cluster joined by address; the robustness table;
+bad seed specifications.
 
 A short schedule (--trials) keeps it under a couple of minutes here: most of that is Ray starting its processes.
 """
@@ -184,3 +185,51 @@ def test_robustness_of_the_robot_counts_whole_tours_without_collision() -> None:
     assert t["passing"] == {"final tour: every goal reached": [1, 3], "final tour: 0 collisions": [1, 2]}
     assert t["passing_all"] == [1]
     assert t["figures"]["goals_reached"]["median"] == 5.0
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.native
+def test_sweep_joins_a_running_cluster_by_address(tmp_path: Path) -> None:
+    """`ray start --head` (token authentication, Ray's default since 2.61: a token made for the test), then
+    `mflc sweep --address HOST:PORT`: the tasks run on the cluster's worker and learn what a run on this machine
+    learns; without the token the sweep stops with Ray's reason before any task."""
+    need(build_dir("native") / "mflc_fw", "native firmware")
+    import secrets
+
+    ray_bin = Path(sys.executable).with_name("ray")
+    port = _free_port()
+    env = {**os.environ, "RAY_AUTH_TOKEN": secrets.token_hex(16)}
+    start = subprocess.run([str(ray_bin), "start", "--head", f"--port={port}", "--num-cpus=1",
+                            "--include-dashboard=false", "--disable-usage-stats"],
+                           env=env, capture_output=True, text=True, timeout=180)
+    assert start.returncode == 0, start.stderr[-2000:]
+    try:
+        exp, out = "d1_subject2_p8m8", tmp_path / "sweep"
+        cmd = [sys.executable, "-m", "mflc.cli", "sweep", exp, "--seeds", "1-2", "--trials", str(TRIALS),
+               "--address", f"127.0.0.1:{port}", "--out", str(out)]
+        r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-3000:]
+        doc = json.loads((out / "sweep.json").read_text())
+        assert doc["cluster"] == f"127.0.0.1:{port}" and doc["workers"] == 1
+        assert f"of the cluster at 127.0.0.1:{port}" in (out / "sweep.md").read_text()
+        alone = subprocess.run([sys.executable, "-m", "mflc.cli", "train", exp, "--seed", "2", "--trials",
+                                str(TRIALS), "--out", str(tmp_path / "alone"), "--no-figures"],
+                               cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert alone.returncode == 0, alone.stderr[-2000:]
+        mine = json.loads((tmp_path / "alone" / "results.json").read_text())
+        assert doc["table"][exp]["table_crc32"]["2"] == mine["firmware_table_crc32"]
+        no_token = {k: v for k, v in env.items() if k != "RAY_AUTH_TOKEN"}
+        no_token["RAY_AUTH_TOKEN_PATH"] = str(tmp_path / "no-such-token")
+        bad = subprocess.run(cmd[:-1] + [str(tmp_path / "bad")], cwd=ROOT, env=no_token, capture_output=True,
+                             text=True, timeout=120)
+        assert bad.returncode != 0 and f"--address 127.0.0.1:{port}: cannot join a Ray cluster there" in bad.stderr
+        assert not (tmp_path / "bad" / exp).exists()
+    finally:
+        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)
