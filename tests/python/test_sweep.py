@@ -206,11 +206,20 @@ def test_sweep_joins_a_running_cluster_by_address(tmp_path: Path) -> None:
     ray_bin = Path(sys.executable).with_name("ray")
     port = _free_port()
     env = {**os.environ, "RAY_AUTH_TOKEN": secrets.token_hex(16)}
-    start = subprocess.run([str(ray_bin), "start", "--head", f"--port={port}", "--num-cpus=1",
-                            "--include-dashboard=false", "--disable-usage-stats"],
-                           env=env, capture_output=True, text=True, timeout=180)
-    assert start.returncode == 0, start.stderr[-2000:]
+    # --block: the head's processes live as long as this one, in a session of their own, so the test stops its own
+    # cluster only (`ray stop` would stop every Ray of this machine, a user's too)
+    log = tmp_path / "ray_head.log"
+    with log.open("w") as f:
+        head = subprocess.Popen([str(ray_bin), "start", "--head", "--block", f"--port={port}", "--num-cpus=1",
+                                 "--include-dashboard=false", "--disable-usage-stats"],
+                                env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
     try:
+        status = [str(ray_bin), "status", f"--address=127.0.0.1:{port}"]
+        deadline = time.monotonic() + 180
+        while subprocess.run(status, env=env, capture_output=True, timeout=120).returncode != 0:
+            assert head.poll() is None, f"ray start --head ended: {log.read_text()[-2000:]}"
+            assert time.monotonic() < deadline, "the Ray head did not come up within 180 s"
+            time.sleep(1.0)
         exp, out = "d1_subject2_p8m8", tmp_path / "sweep"
         cmd = [sys.executable, "-m", "mflc.cli", "sweep", exp, "--seeds", "1-2", "--trials", str(TRIALS),
                "--address", f"127.0.0.1:{port}", "--out", str(out)]
@@ -232,4 +241,9 @@ def test_sweep_joins_a_running_cluster_by_address(tmp_path: Path) -> None:
         assert bad.returncode != 0 and f"--address 127.0.0.1:{port}: cannot join a Ray cluster there" in bad.stderr
         assert not (tmp_path / "bad" / exp).exists()
     finally:
-        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)
+        os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+            head.wait(timeout=30)
