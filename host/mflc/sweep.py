@@ -360,6 +360,8 @@ def _init_ray(address: str | None, workers: int | None) -> Any:
     # the project's packages on sys.path of every worker (a local cluster; a remote one has the package installed)
     kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
     if address is None:
+        # "local": a new Ray of its own even where /tmp/ray names a cluster (one `ray start` left, running or not)
+        kw["address"] = "local"
         kw["num_cpus"] = workers or os.cpu_count() or 1
     elif workers is not None:
         raise ConfigError("--workers applies to a local Ray; a cluster's size is its own (--address)")

@@ -198,8 +198,9 @@ def _free_port() -> int:
 @pytest.mark.native
 def test_sweep_joins_a_running_cluster_by_address(tmp_path: Path) -> None:
     """`ray start --head` (token authentication, Ray's default since 2.61: a token made for the test), then
-    `mflc sweep --address HOST:PORT`: the tasks run on the cluster's worker and learn what a run on this machine
-    learns; without the token the sweep stops with Ray's reason before any task."""
+    `mflc sweep --address HOST:PORT`: the tasks run on the cluster's worker and learn what a local sweep learns
+    (which starts a Ray of its own beside the cluster); without the token the sweep stops with Ray's reason before
+    any task."""
     need(build_dir("native") / "mflc_fw", "native firmware")
     import secrets
 
@@ -228,12 +229,15 @@ def test_sweep_joins_a_running_cluster_by_address(tmp_path: Path) -> None:
         doc = json.loads((out / "sweep.json").read_text())
         assert doc["cluster"] == f"127.0.0.1:{port}" and doc["workers"] == 1
         assert f"of the cluster at 127.0.0.1:{port}" in (out / "sweep.md").read_text()
-        alone = subprocess.run([sys.executable, "-m", "mflc.cli", "train", exp, "--seed", "2", "--trials",
-                                str(TRIALS), "--out", str(tmp_path / "alone"), "--no-figures"],
-                               cwd=ROOT, capture_output=True, text=True, timeout=300)
-        assert alone.returncode == 0, alone.stderr[-2000:]
-        mine = json.loads((tmp_path / "alone" / "results.json").read_text())
-        assert doc["table"][exp]["table_crc32"]["2"] == mine["firmware_table_crc32"]
+        # without --address a sweep starts a Ray of its own, even now that `ray start` has named its cluster in
+        # Ray's temp directory (ray_current_cluster), and learns what the cluster's task learned
+        local = subprocess.run([sys.executable, "-m", "mflc.cli", "sweep", exp, "--seeds", "2", "--trials",
+                                str(TRIALS), "--workers", "1", "--out", str(tmp_path / "local"), "--no-progress"],
+                               cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+        assert local.returncode == 0, local.stderr[-2000:]
+        mine = json.loads((tmp_path / "local" / "sweep.json").read_text())
+        assert mine["cluster"] == "local"
+        assert doc["table"][exp]["table_crc32"]["2"] == mine["table"][exp]["table_crc32"]["2"]
         no_token = {k: v for k, v in env.items() if k != "RAY_AUTH_TOKEN"}
         no_token["RAY_AUTH_TOKEN_PATH"] = str(tmp_path / "no-such-token")
         bad = subprocess.run(cmd[:-1] + [str(tmp_path / "bad")], cwd=ROOT, env=no_token, capture_output=True,
@@ -247,3 +251,8 @@ def test_sweep_joins_a_running_cluster_by_address(tmp_path: Path) -> None:
         except subprocess.TimeoutExpired:
             os.killpg(head.pid, signal.SIGKILL)
             head.wait(timeout=30)
+        from ray._common.utils import get_ray_address_file
+
+        named = Path(get_ray_address_file(None))  # `ray start` names its cluster there; a stopped head leaves it
+        if named.exists() and named.read_text().strip().endswith(f":{port}"):
+            named.unlink()
