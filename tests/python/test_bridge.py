@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from conftest import build_dir, need
+from netutil import free_port
 from hil_sim.bridge import CartBridge, DroneBridge, RobotBridge, enu_from_ned, ned_from_enu
 from hil_sim.plants.cart_pendulum import CartPendulum, wrap_angle
 from hil_sim.plants.robot import FieldMap, MobileRobot, Obstacle
@@ -319,14 +320,10 @@ def test_frames_enu_ned_round_trip():
 
 
 def _builtin_vehicle():
-    import socket
-
     from hil_sim.mavlink_vehicle import MavlinkVehicle
     from hil_sim.plants.quadrotor import Quadrotor
 
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     v = MavlinkVehicle(Quadrotor(seed=1, bounds_m=10.0), f"udpout:127.0.0.1:{port}", streams=False)
     v.reset(options={"position": (0.0, 0.0), "altitude_m": 1.0})
     return v
@@ -388,16 +385,12 @@ def test_drone_lockstep_with_the_firmware_is_deterministic(native_fw):
 def test_drone_realtime_against_a_sitl_over_udp(native_fw):
     """The external-SITL path: the built-in vehicle runs on its own in real time and the bridge only has
     its MAVLink URL (as with PX4: udpin), firmware in FREE_RUN."""
-    import socket
-
     from hil_sim.mavlink_vehicle import MavlinkVehicle
     from hil_sim.plants.quadrotor import Quadrotor
 
     _design_or_skip(native_fw, "D2_DRONE")
     native_fw.episode(1, 1, target=(6.0, 4.0))
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     v = MavlinkVehicle(Quadrotor(seed=1, bounds_m=10.0), f"udpout:127.0.0.1:{port}")
     v.reset(options={"position": (0.0, 0.0), "altitude_m": 1.0})
     v.set_param("COM_OF_LOSS_T", 5.0)  # a stalled test machine must not end offboard

@@ -13,7 +13,6 @@ on Q_All, the source agent K) with its float reference (host/mflc/learning/d3.py
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from conftest import ROOT, build_dir, need
 from mflc import designs

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import shlex
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -19,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from conftest import ROOT, build_dir, need
+from netutil import free_port
 
 sys.path.insert(0, str(ROOT / "tools"))
 import boardgen  # noqa: E402
@@ -90,9 +90,7 @@ def test_qemu_board_command_runs_the_image():
     need(build_dir("stm32") / "mflc_fw.elf", "STM32F405 image")
     if shutil.which("qemu-system-arm") is None:
         pytest.skip("qemu-system-arm not installed")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port("tcp")
     cmd = shlex.split(_dry("netduinoplus2", "--no-build", "--port", str(port))[0])
     proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:

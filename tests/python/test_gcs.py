@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -29,6 +28,7 @@ from mflc.gcs import MavlinkMonitor, ParamTable, claim_system_id, signing_key  #
 from mflc.training import Callback  # noqa: E402
 
 from conftest import build_dir, need  # noqa: E402
+from netutil import free_port  # noqa: E402
 
 pytestmark = pytest.mark.mavlink
 EXP = "d2_lean_rapid_position"
@@ -42,12 +42,6 @@ LONGER = [*SHORT[:2], "schedule.trials_per_target=150", *SHORT[3:]]
 @pytest.fixture(scope="module")
 def native_fw() -> Path:
     return need(build_dir("native") / "mflc_fw", "native firmware")
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Gcs:

@@ -11,7 +11,6 @@ import math
 import os
 import shutil
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -27,24 +26,17 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from hil_sim.mavlink_vehicle import FlightMode, MavlinkVehicle  # noqa: E402
+from netutil import free_port  # noqa: E402
 
 pytestmark = pytest.mark.mavlink
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 @pytest.fixture
 def vehicle_port():
     """A vehicle running in real time, sending to a free port; yields (vehicle, port)."""
-    port = free_udp_port()
+    port = free_port()
     vehicle = MavlinkVehicle(connection=f"udpout:127.0.0.1:{port}").start()
     try:
         yield vehicle, port
@@ -208,7 +200,7 @@ class _Client:
 
 @pytest.fixture
 def lockstep():
-    port = free_udp_port()
+    port = free_port()
     vehicle = MavlinkVehicle(connection=f"udpout:127.0.0.1:{port}")
     client = _Client(vehicle, port)
     try:
@@ -308,7 +300,7 @@ def test_offboard_needs_setpoints_and_falls_back_to_hold(lockstep):
 
 def test_lockstep_is_deterministic_and_pose_matches_plant():
     def flight():
-        v = MavlinkVehicle(connection=f"udpout:127.0.0.1:{free_udp_port()}")
+        v = MavlinkVehicle(connection=f"udpout:127.0.0.1:{free_port()}")
         try:
             assert v.arm() == mavlink2.MAV_RESULT_ACCEPTED
             assert v.takeoff(1.0) == mavlink2.MAV_RESULT_ACCEPTED
@@ -333,7 +325,7 @@ def test_lockstep_is_deterministic_and_pose_matches_plant():
 
 
 def test_cli_runs_the_vehicle_alone():
-    port = free_udp_port()
+    port = free_port()
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "host"),
                                                        os.environ.get("PYTHONPATH", "")]))
@@ -352,7 +344,7 @@ def test_cli_runs_the_vehicle_alone():
 
 
 def test_offboard_position_setpoint_and_return_to_launch():
-    v = MavlinkVehicle(connection=f"udpout:127.0.0.1:{free_udp_port()}", streams=False)
+    v = MavlinkVehicle(connection=f"udpout:127.0.0.1:{free_port()}", streams=False)
     try:
         v.arm()
         v.takeoff(1.5)
@@ -381,7 +373,7 @@ def test_offboard_position_setpoint_and_return_to_launch():
 
 def test_signing_rejects_unsigned_commands():
     key = bytes(range(32))
-    port = free_udp_port()
+    port = free_port()
     vehicle = MavlinkVehicle(connection=f"udpout:127.0.0.1:{port}", signing_key=key)
     client = _Client(vehicle, port)
     try:
@@ -406,7 +398,7 @@ def test_reset_starts_an_episode_in_the_air_and_reports_collisions():
     from hil_sim.plants.quadrotor import Quadrotor
 
     plant = Quadrotor(obstacles=[(2.0, 0.0)], bounds_m=10.0)
-    v = MavlinkVehicle(plant, f"udpout:127.0.0.1:{free_udp_port()}", streams=False)
+    v = MavlinkVehicle(plant, f"udpout:127.0.0.1:{free_port()}", streams=False)
     try:
         for _ in range(10):
             v.step()

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from hil_sim.maps import astar, check_map, generate_map, map_from_spec, occupancy
-from hil_sim.plants.constraints import PlantConfigError
 from hil_sim.plants.robot import FieldMap, Obstacle
 from hil_sim.tracker import ExternalTracker, TrackerParams
 from mflc.errors import ConfigError

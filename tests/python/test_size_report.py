@@ -7,7 +7,6 @@ import importlib.util
 import json
 import sys
 
-import pytest
 
 from conftest import ROOT, build_dir, need
 

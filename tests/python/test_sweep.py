@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, build_dir, need
+from netutil import free_port
 from mflc.errors import ConfigError
 from mflc.sweep import deterministic_part, parse_seeds, robustness
 
@@ -187,14 +188,6 @@ def test_robustness_of_the_robot_counts_whole_tours_without_collision() -> None:
     assert t["figures"]["goals_reached"]["median"] == 5.0
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.mark.native
 def test_sweep_joins_a_running_cluster_by_address(tmp_path: Path) -> None:
     """`ray start --head` (token authentication, Ray's default since 2.61: a token made for the test), then
@@ -205,7 +198,7 @@ def test_sweep_joins_a_running_cluster_by_address(tmp_path: Path) -> None:
     import secrets
 
     ray_bin = Path(sys.executable).with_name("ray")
-    port = _free_port()
+    port = free_port("tcp")
     env = {**os.environ, "RAY_AUTH_TOKEN": secrets.token_hex(16)}
     # --block: the head's processes live as long as this one, in a session of their own, so the test stops its own
     # cluster only (`ray stop` would stop every Ray of this machine, a user's too)
