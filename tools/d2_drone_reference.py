@@ -3,7 +3,7 @@
 firmware, the same rules, recognition, timing and draws, on the rig's exact plant. For the robustness figures over
 seeds and targets (figures, not tests):
 
-    .venv/bin/python tools/d2_drone_reference.py [--exp FILE] [--seeds 1-5] [--targets 1-6] [--episodes N] [--json OUT]
+    .venv/bin/python tools/d2_drone_reference.py [--exp FILE] [--seeds 1-5] [--targets 1-6] [--episodes N] [--settle N] [--probe N] [--json OUT]
 """
 
 from __future__ import annotations
@@ -31,10 +31,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--targets", default=None, help="targets by number, e.g. 1-6 (default: all)")
     ap.add_argument("--episodes", type=int, default=None, help="learning episodes per target (default: the file's)")
     ap.add_argument("--settle", type=int, default=None, help="schedule.settle_episodes (default: the file's)")
+    ap.add_argument("--probe", type=int, default=None, help="schedule.probe_every (default: the file's)")
     ap.add_argument("--json", default=None, help="write every result here")
     a = ap.parse_args(argv)
     d = designs.load(designs.find_experiment(a.exp))
     cfg = d.cfg if a.settle is None else dataclasses.replace(d.cfg, settle_episodes=a.settle)
+    cfg = cfg if a.probe is None else dataclasses.replace(cfg, probe_every=a.probe)
     seeds = _span(a.seeds) if a.seeds else [cfg.seed]
     targets = [t - 1 for t in _span(a.targets)] if a.targets else list(range(len(cfg.targets)))
     plant = rig_factory("drone").plant(d.rig_spec(), seed=0)

@@ -20,7 +20,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -29,6 +28,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, build_dir, need
+from netutil import free_port
 from mflc import designs
 from mflc.errors import ConfigError, LinkTimeoutError, TableFullError
 from mflc.learning import d2_drone as L
@@ -85,9 +85,7 @@ def test_bad_geometry_is_refused_by_name(override: str, what: str) -> None:
 def test_a_vehicle_that_does_not_answer_is_a_clear_error() -> None:
     from hil_sim.bridge import DroneBridge
 
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
 
     class _NoFirmware:
         on_text = None
@@ -282,6 +280,28 @@ def test_greedy_evaluation_reaches_and_holds_all_six_targets(ci_run: tuple[Path,
     assert "## Chapter 3.3: the drone among obstacles" in text and "| T5 | (-6, 6) | yes |" in text
 
 
+def test_the_sweeps_robustness_rules_read_this_runs_results(ci_run: tuple[Path, str]) -> None:
+    """`mflc sweep`'s per-target rules judged on the real results.json of CI's run (not on a constructed
+    summary): every target passes, so the rules read the keys the run writes; with one target's hold removed
+    from that same summary, exactly that target and the "all" row fail."""
+    from mflc.sweep import robustness
+
+    out, _ = ci_run
+    res = json.loads((out / "results.json").read_text())
+    table = robustness([res])[res["experiment"]]
+    assert table["design"] == "D2_DRONE"
+    assert len(table["passing"]) == len(res["targets"]) == 6
+    assert all(seeds == [res["seed"]] for seeds in table["passing"].values()), table["passing"]
+    assert table["passing_all"] == [res["seed"]]
+    assert table["figures"]["targets reached and held"]["median"] == 6
+    broken = json.loads(json.dumps(res))
+    broken["targets"][4]["held"] = False
+    t2 = robustness([broken])[res["experiment"]]
+    failing = [name for name, seeds in t2["passing"].items() if not seeds]
+    assert len(failing) == 1 and failing[0].startswith("T5 "), failing
+    assert t2["passing_all"] == []
+
+
 @pytest.mark.mavlink
 def test_learned_knowledge_flown_in_real_time_watched_by_a_mavlink_client(ci_run: tuple[Path, str],
                                                                           tmp_path: Path) -> None:
@@ -297,9 +317,7 @@ def test_learned_knowledge_flown_in_real_time_watched_by_a_mavlink_client(ci_run
     knowledge = tmp_path / "knowledge_t3.npz"  # CI's knowledge of T3 (-6, 0), the third of the six
     with np.load(out / "knowledge.npz") as k:
         np.savez(knowledge, q=k["q"][2:3])
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
     tx, ty = json.loads(SHORT_TARGET)
     seen: dict[str, list] = {"offboard": [], "dist": []}
@@ -413,6 +431,54 @@ def test_the_firmware_settles_as_the_reference_does(tmp_path: Path) -> None:
     last = _settled(learn, trials[-1], 20)
     assert t["learning"]["settled_at_episode"] == last and t["learning"]["episodes"] == last + 1
     assert trials[-1]["k"] == 40 and res["trials"] == last + 2 and t["reached"] and t["held"]
+
+
+# Probes (schedule.probe_every, ASSUMPTIONS "D2 drone"): T3 with 40 learning episodes, no settling at the end, every
+# 5th a probe; on seed 33 the probes at episodes 4 and 9 fail (they are learned after) and the one at 14 reaches
+PROBE = ("arena.targets=[[-6.0, 0.0]]", "schedule.episodes_per_target=40", "schedule.settle_episodes=0",
+         "schedule.probe_every=5")
+
+
+def _ended_at_a_probe(learn: list[dict], ev: dict) -> int:
+    """The learning ended at the first probe that reached, and the evaluation flew it again, to the hold."""
+    last = len(learn) - 1
+    assert last < 39 and (last + 1) % 5 == 0, f"the learning did not end at a probe ({len(learn)} episodes)"
+    assert learn[last]["reached"] and not any(learn[j]["reached"] for j in range(4, last, 5))
+    assert ev["reached"] and ev["held"] and not ev["collision"] and not ev["out_of_range"]
+    assert ev["time_s"] == learn[last]["time_s"]
+    return last
+
+
+def test_a_probe_that_reaches_ends_the_learning() -> None:
+    """The float reference with probes: a probe chooses greedily on fixed knowledge; a failed one is learned after
+    it, so the next episodes differ from a run without probes, but the episodes before the first probe are the
+    same flights (each episode's draws are its own); the first probe that reaches ends the learning."""
+    from mflc.rig import rig_factory
+
+    d = designs.load(EXP, overrides=list(PROBE))
+    plant = rig_factory("drone").plant(d.rig_spec(), seed=0)
+    _, recs = L.run_reference(d.cfg, plant, 0, d.seed)
+    learn = [r for r in recs if r["learning"]]
+    last = _ended_at_a_probe(learn, recs[-1])
+    assert last > 4, "the first probe already reached: nothing was learned after a failed probe"
+    d0 = designs.load(EXP, overrides=[*PROBE[:3], "schedule.probe_every=0"])
+    _, recs0 = L.run_reference(d0.cfg, plant, 0, d0.seed)
+    assert learn[:4] == recs0[:4] and learn[4:last + 1] != recs0[4:last + 1]
+
+
+def test_the_firmware_probes_as_the_reference_does(tmp_path: Path) -> None:
+    """The same probes through the native firmware end the learning at the same episode as the reference."""
+    from mflc.rig import rig_factory
+
+    need(build_dir("native") / "mflc_fw", "native firmware")
+    res = _train(tmp_path / "probe", "native", *PROBE)
+    trials = json.loads((tmp_path / "probe" / "trials.json").read_text())
+    learn = [r for r in trials if r["learning"]]
+    last = _ended_at_a_probe(learn, trials[-1])
+    assert res["targets"][0]["learning"]["settled_at_episode"] == last
+    d = designs.load(EXP, overrides=list(PROBE))
+    _, recs = L.run_reference(d.cfg, rig_factory("drone").plant(d.rig_spec(), seed=0), 0, d.seed)
+    assert [r["reached"] for r in learn] == [r["reached"] for r in recs if r["learning"]]
 
 
 def _train(out: Path, firmware: str, *sets: str) -> dict:

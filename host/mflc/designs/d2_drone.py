@@ -28,7 +28,7 @@ import numpy as np
 from mflc.designs.base import DRONE_VIEW, Design, Progress, TableSpec, TrialPlan
 from mflc.errors import ConfigError
 from mflc.learning import experiment as X
-from mflc.learning.d2_drone import D2DroneConfig, check_geometry, clearance_m, q_update, reward
+from mflc.learning.d2_drone import D2DroneConfig, check_geometry, clearance_m, is_probe, q_update, reward
 from mflc.learning.recognition import ORDER_CENTRE_OUT, disc_hash
 from mflc.protocol import messages as M
 from mflc.rig import Tick
@@ -71,6 +71,7 @@ _SCHEMA: X.Schema = [
     ("schedule.episodes_per_target", "episodes_per_target", "int", _nonneg, "must be >= 0"),
     ("schedule.eval_episodes", "eval_episodes", "int", _nonneg, "must be >= 0"),
     ("schedule.settle_episodes", "settle_episodes", "int", _nonneg, "must be >= 0"),
+    ("schedule.probe_every", "probe_every", "int", _nonneg, "must be >= 0"),
     ("schedule.episode_time_s", "episode_time_s", "num", _pos, "must be > 0"),
     ("schedule.end_at_capture", "end_at_capture", "bool", None, ""),
     ("arena.start", "start", "pair_any", None, ""),
@@ -90,7 +91,7 @@ _SCHEMA: X.Schema = [
     ("mavlink.out", "mavlink_out", "str", None, ""),
 ]
 #: where the vehicle streams MAVLink for a ground station when the file does not say (QGroundControl's port)
-_OPTIONAL = {"mavlink.out": "udpout:127.0.0.1:14550", "schedule.settle_episodes": 0}
+_OPTIONAL = {"mavlink.out": "udpout:127.0.0.1:14550", "schedule.settle_episodes": 0, "schedule.probe_every": 0}
 
 
 def parse_d2_drone(doc: dict[str, Any], where: str = "<experiment>") -> D2DroneConfig:
@@ -209,12 +210,17 @@ class D2Drone(Design):
         c = self.cfg
         return c.episodes_per_target - min(c.settle_episodes, c.episodes_per_target)
 
+    def settles(self, j: int) -> bool:
+        """Whether a target's learning episode ``j`` is a settling episode: one of the last ``settle_episodes``,
+        or a probe (every ``probe_every``-th before them)."""
+        return j < self.cfg.episodes_per_target and (j >= self.settle_from or is_probe(self.cfg, j))
+
     def next_trial(self, k: int, prog: Progress) -> int:
         """After a settling episode that reached the target the target's learning is over: its evaluation next."""
         t, j = self._where(k)
         last = prog.trials[-1] if prog.trials else None
         settled = last is not None and last["k"] == k and last["learning"] and last["reached"]
-        if settled and self.settle_from <= j < self.cfg.episodes_per_target:
+        if settled and self.settles(j):
             return t * self.per_target + self.cfg.episodes_per_target
         return k + 1
 
@@ -225,7 +231,7 @@ class D2Drone(Design):
         new_target = t != self.current
         self.current = t
         return TrialPlan(
-            c.policy if j < self.settle_from else c.eval_policy,
+            c.eval_policy if self.settles(j) or not learning else c.policy,
             c.epsilon,
             target=c.targets[t],
             learn=learning,
@@ -248,7 +254,7 @@ class D2Drone(Design):
         self._reward = 0.0
         self._pending: dict[int, tuple[int, int, float]] = {}
         _, j = self._where(k)
-        self._settling = plan.learn and j >= self.settle_from
+        self._settling = plan.learn and self.settles(j)
         self._deferred = []
         self._t0 = prog.sim_time_s
 
@@ -391,9 +397,7 @@ class D2Drone(Design):
                 "first_success_episode": next((i for i, r in enumerate(learn) if r["reached"]), None),
                 "episodes": len(learn),
                 # the settling episode whose greedy choice reached the target (the learning ended there), or None
-                "settled_at_episode": next(
-                    (i for i, r in enumerate(learn) if i >= self.settle_from and r["reached"]), None
-                ),
+                "settled_at_episode": next((i for i, r in enumerate(learn) if self.settles(i) and r["reached"]), None),
             }
             targets.append(entry)
         reached = [t for t in targets if t["reached"] and t["held"]]

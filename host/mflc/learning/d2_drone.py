@@ -71,6 +71,10 @@ class D2DroneConfig:
     #: the last of ``episodes_per_target`` learning episodes that choose with ``eval_policy`` and still learn;
     #: the first of them that reaches the target ends the target's learning (docs/ASSUMPTIONS.md, "D2 drone")
     settle_episodes: int = 0
+    #: every ``probe_every``-th learning episode before the settling ones is a settling episode too (a probe):
+    #: greedy on fixed knowledge, learned after only if it failed, and ending the learning if it reached the
+    #: target; 0: no probes (docs/ASSUMPTIONS.md, "D2 drone")
+    probe_every: int = 0
     plant_overrides: dict[str, Any] = field(default_factory=dict)
     sensors: dict[str, Any] = field(default_factory=dict)
 
@@ -101,6 +105,11 @@ class D2DroneConfig:
         for a in self.axes:
             n *= a.n
         return n
+
+
+def is_probe(cfg: D2DroneConfig, j: int) -> bool:
+    """Whether learning episode ``j`` (0-based, of a target) is a probe: every ``probe_every``-th one."""
+    return cfg.probe_every > 0 and (j + 1) % cfg.probe_every == 0
 
 
 def state_index(cfg: D2DroneConfig, x: float, y: float, vx: float, vy: float) -> int:
@@ -216,7 +225,8 @@ def run_reference(
         j += 1
         learning = j < n_eps
         rng = mode_rng(trial_seed(seed, first_trial + j))
-        pol = cfg.policy if j < settle_from else cfg.eval_policy
+        settling = learning and (j >= settle_from or is_probe(cfg, j))
+        pol = cfg.eval_policy if settling or not learning else cfg.policy
         plant.reset(options={"position": list(cfg.start), "altitude_m": cfg.altitude_m})
         att = (0.0, 0.0, 0.0)
         prev: tuple[int, list[int], float] | None = None
@@ -224,7 +234,6 @@ def run_reference(
         since = renew
         started = False
         event = None
-        settling = learning and j >= settle_from
         # a settling episode's steps are learned after it, only if it did not reach the target
         deferred: list[_Step] | None = [] if settling else None
         for k in range(n_ticks):
