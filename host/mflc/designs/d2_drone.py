@@ -28,7 +28,7 @@ import numpy as np
 from mflc.designs.base import DRONE_VIEW, Design, Progress, TableSpec, TrialPlan
 from mflc.errors import ConfigError
 from mflc.learning import experiment as X
-from mflc.learning.d2_drone import D2DroneConfig, check_geometry, clearance_m, is_probe, q_update, reward
+from mflc.learning.d2_drone import D2DroneConfig, check_geometry, clearance_m, q_update, reward, settle_from, settles
 from mflc.learning.recognition import ORDER_CENTRE_OUT, disc_hash
 from mflc.protocol import messages as M
 from mflc.rig import Tick
@@ -207,13 +207,12 @@ class D2Drone(Design):
     @property
     def settle_from(self) -> int:
         """The episode (of a target's) from which the learning episodes choose with ``eval_policy``."""
-        c = self.cfg
-        return c.episodes_per_target - min(c.settle_episodes, c.episodes_per_target)
+        return settle_from(self.cfg, self.cfg.episodes_per_target)
 
     def settles(self, j: int) -> bool:
         """Whether a target's learning episode ``j`` is a settling episode: one of the last ``settle_episodes``,
         or a probe (every ``probe_every``-th before them)."""
-        return j < self.cfg.episodes_per_target and (j >= self.settle_from or is_probe(self.cfg, j))
+        return settles(self.cfg, j, self.cfg.episodes_per_target)
 
     def next_trial(self, k: int, prog: Progress) -> int:
         """After a settling episode that reached the target the target's learning is over: its evaluation next."""

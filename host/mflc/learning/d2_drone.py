@@ -112,6 +112,17 @@ def is_probe(cfg: D2DroneConfig, j: int) -> bool:
     return cfg.probe_every > 0 and (j + 1) % cfg.probe_every == 0
 
 
+def settle_from(cfg: D2DroneConfig, n_eps: int) -> int:
+    """The learning episode (of a target's ``n_eps``) from which every episode is a settling episode."""
+    return n_eps - min(cfg.settle_episodes, n_eps)
+
+
+def settles(cfg: D2DroneConfig, j: int, n_eps: int) -> bool:
+    """Whether a target's learning episode ``j`` of ``n_eps`` is a settling episode (greedy on fixed knowledge,
+    learned after it only if it failed): one of the last ``settle_episodes``, or a probe before them."""
+    return j < n_eps and (j >= settle_from(cfg, n_eps) or is_probe(cfg, j))
+
+
 def state_index(cfg: D2DroneConfig, x: float, y: float, vx: float, vy: float) -> int:
     """Row-major state index of (x, y, vx, vy) (nearest grid points, ends clamped), as disc_state_index."""
     s = 0
@@ -219,13 +230,12 @@ def run_reference(
     lim = cfg.max_angle_rad
     radius = float(plant.params.body_radius_m)
     records = []
-    settle_from = n_eps - min(cfg.settle_episodes, n_eps)
     j = -1
     while j + 1 < n_eps + cfg.eval_episodes:
         j += 1
         learning = j < n_eps
         rng = mode_rng(trial_seed(seed, first_trial + j))
-        settling = learning and (j >= settle_from or is_probe(cfg, j))
+        settling = settles(cfg, j, n_eps)
         pol = cfg.eval_policy if settling or not learning else cfg.policy
         plant.reset(options={"position": list(cfg.start), "altitude_m": cfg.altitude_m})
         att = (0.0, 0.0, 0.0)
