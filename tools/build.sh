@@ -53,6 +53,10 @@ if command -v clang >/dev/null; then
         firmware/core/*.c firmware/core/proto/frame.c firmware/core/proto/mflc_msgs.c firmware/core/proto/can.c \
         firmware/core/proto/slcan.c -o build/fuzz/fuzz_app
 fi
+# the plants' inner loops for the simulator (hil_sim/plants/native.py; the same bits as their Python code:
+# no fused multiply-adds, libm's sin and cos as Python's math module calls them)
+cc -std=c11 -O2 -fPIC -shared -ffp-contract=off -fno-builtin -Wall -Wextra -Werror \
+   -o build/native-release/libmflc_plants.so hil_sim/plants/native.c -lm
 # randomly corrupted frames into the deframer, optimised (bench/corrupt_frames.py runs 10^7)
 mkdir -p build/tools
 cc -std=c11 -O2 -Wall -Wextra -Werror -Ifirmware/core/proto tests/c/proto/corrupt_frames.c \

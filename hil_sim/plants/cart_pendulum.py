@@ -52,13 +52,16 @@ calibration are explained in ``docs/ASSUMPTIONS.md`` (section "Cart-pendulum").
 
 from __future__ import annotations
 
+import ctypes
 import math
+import struct
 from dataclasses import dataclass, replace
 from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
 
+from . import native
 from .constraints import Constraints, PlantConfigError, PlantStateError, TipBox, params_from_dict
 
 __all__ = [
@@ -74,6 +77,11 @@ __all__ = [
     "LEAN_PD_KD_V_S_PER_RAD",
     "TABLE_3_1",
 ]
+
+
+_CONSTRAINT_NAMES: tuple[str | None, ...] = (None, "cart", "tip")  # mflc_cart_step's return codes
+_PACK4 = struct.Struct("4d").pack_into
+_UNPACK5 = struct.Struct("5d").unpack_from
 
 
 def wrap_angle(theta_rad: float) -> float:
@@ -155,6 +163,8 @@ class CartPendulum:
         self.state: np.ndarray = np.array([0.0, 0.0, math.pi, 0.0])
         self.time_s: float = 0.0
         self._voltage_v: float = 0.0
+        self._nkey: tuple[Any, Any] = (None, None)  # what the compiled step's constants were built from
+        self._nk = 0  # their address (0: none)
 
     @property
     def params(self) -> CartPendulumParams:
@@ -309,6 +319,36 @@ class CartPendulum:
         }
         return np.array([x, xd, th, w]), 0.0, terminated, False, info
 
+    def _native_k(self) -> int:
+        """The address of the compiled step's constants for the current params and constraints (rebuilt when
+        either is replaced), or 0 where the compiled loops are not available (hil_sim.plants.native)."""
+        self._nkey = (self._params, self.constraints)
+        lib = native.library()
+        if lib is None:
+            self._nk = 0
+            return 0
+        p, cons = self.params, self.constraints
+        boxes = [v for b in cons.tip_boxes for v in (b.x_min_m, b.x_max_m, b.height_min_m, b.height_max_m)]
+        self._nboxes = (ctypes.c_double * max(1, len(boxes)))(*boxes)
+        lo, hi = cons.cart_interval_m if cons.cart_interval_m is not None else (0.0, 0.0)
+        self._nbuf = (ctypes.c_double * 5)()  # (x, xd, th, w) in and out, then theta wrapped
+        self._nkst = native.CartK(
+            *self._k,
+            p.dt_s / p.substeps,
+            p.pole_length_m,
+            lo,
+            hi,
+            p.substeps,
+            cons.cart_interval_m is not None,
+            len(cons.tip_boxes),
+            0,
+            ctypes.cast(self._nboxes, ctypes.POINTER(ctypes.c_double)),
+            ctypes.cast(self._nbuf, ctypes.POINTER(ctypes.c_double)),
+        )
+        self._nstep = lib.mflc_cart_step
+        self._nk = ctypes.addressof(self._nkst)
+        return self._nk
+
     def step_fast(self, volts: float) -> tuple[float, float, float, float, str | None, bool]:
         """``step()`` without the arrays and the info dict, for lockstep loops that run it 10^5-10^6 times:
         ``(x, xdot, theta wrapped, omega, constraint or None, terminated)`` with the same physics, bit for bit."""
@@ -321,6 +361,15 @@ class CartPendulum:
         self._voltage_v = v
         st = self.state
         x, xd, th, w = float(st[0]), float(st[1]), float(st[2]), float(st[3])
+        nk = self._nk if self._nkey[0] is self._params and self._nkey[1] is self.constraints else self._native_k()
+        if nk:  # the loop below in C (hil_sim/plants/native.c), the same bits
+            buf = self._nbuf
+            _PACK4(buf, 0, x, xd, th, w)
+            hit = self._nstep(nk, v)
+            x, xd, th, w, thw = _UNPACK5(buf)
+            self.state = np.array((x, xd, th, w))
+            self.time_s += p.dt_s
+            return x, xd, thw, w, _CONSTRAINT_NAMES[hit], abs(x) > p.track_limit_m
         h = p.dt_s / p.substeps
         hh, h6 = 0.5 * h, h / 6.0
         constraint: str | None = None

@@ -94,7 +94,9 @@ returns reward 0.0.
 
 from __future__ import annotations
 
+import ctypes
 import math
+import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -102,6 +104,8 @@ from typing import Any
 import numpy as np
 
 from mflc.errors import ConfigError
+
+from . import native
 
 __all__ = [
     "ATTITUDE_RISE_TIME_90_S",
@@ -280,6 +284,8 @@ class Quadrotor:
         b = self.bounds_m
         self.observation_low = np.array([-b, -b, -inf, -inf, -inf, -inf, -tmax, -tmax, -math.pi, -inf, -inf, -inf])
         self.observation_high = np.array([b, b, 0.0, inf, inf, inf, tmax, tmax, math.pi, inf, inf, inf])
+        self._nq_key: QuadrotorParams | None = None  # what the compiled step's constants were built from
+        self._nq = 0  # the address of its buffer (0: none)
         self._set_state_defaults()
 
     # ------------------------------------------------------------------ state
@@ -399,6 +405,52 @@ class Quadrotor:
         dist = (
             self.np_random.normal(0.0, p.disturbance_accel_std_m_s2, 3) if p.disturbance_accel_std_m_s2 > 0.0 else None
         )
+        nq = self._nq if self._nq_key is p else self._native_q()
+        if nq:  # the loop below in C (hil_sim/plants/native.c), the same bits
+            buf = self._nqbuf
+            _QPACK_S(
+                buf,
+                0,
+                self.roll,
+                self.pitch,
+                self.yaw,
+                self.roll_rate,
+                self.pitch_rate,
+                self.yaw_rate,
+                self.thrust_n,
+                self.x,
+                self.y,
+                self.z,
+                self.vx,
+                self.vy,
+                self.vz,
+                1.0 if self.on_ground else 0.0,
+                0.0,
+            )
+            if dist is None:
+                _QPACK_IN(buf, _QIN_OFF, tg.roll, tg.pitch, tg.yaw, t_cmd, 0.0, 0.0, 0.0, 0.0)
+            else:
+                _QPACK_IN(buf, _QIN_OFF, tg.roll, tg.pitch, tg.yaw, t_cmd, *(float(d) for d in dist), 1.0)
+            self._nqstep(nq, nq + _QK_OFF, nq + _QIN_OFF)
+            (
+                self.roll,
+                self.pitch,
+                self.yaw,
+                self.roll_rate,
+                self.pitch_rate,
+                self.yaw_rate,
+                self.thrust_n,
+                self.x,
+                self.y,
+                self.z,
+                self.vx,
+                self.vy,
+                self.vz,
+                og,
+                hl,
+            ) = _QUNPACK_S(buf)
+            self.on_ground, self._hard_landing = og != 0.0, hl != 0.0
+            return self._step_end()
         self._hard_landing = False
         for _ in range(p.substeps):
             # attitude loops (semi-implicit Euler: rate first)
@@ -449,7 +501,10 @@ class Quadrotor:
                 self.z = 0.0
                 self.vx = self.vy = self.vz = 0.0
                 self.on_ground = True
-        self.time_s += p.dt_s
+        return self._step_end()
+
+    def _step_end(self) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        self.time_s += self.params.dt_s
         self.steps += 1
         collision, obstacle = self._collision()
         out = abs(self.x) > self.bounds_m or abs(self.y) > self.bounds_m
@@ -464,6 +519,40 @@ class Quadrotor:
         )
 
     # ------------------------------------------------------------------ internals
+    def _native_q(self) -> int:
+        """The address of the compiled step's buffer (state, constants, inputs) for the current params, or 0
+        where the compiled loops are not available (hil_sim.plants.native)."""
+        p = self._nq_key = self.params
+        lib = native.library()
+        if lib is None:
+            self._nq = 0
+            return 0
+        self._nqbuf = (ctypes.c_double * (len(native.QUAD_STATE) + len(native.QUAD_K) + len(native.QUAD_IN)))()
+        h = p.dt_s / p.substeps
+        k = dict(
+            h=h,
+            motor_alpha=1.0 - math.exp(-h / p.motor_tau_s),
+            wn=p.att_natural_freq_rad_s,
+            zeta=p.att_damping,
+            wny=p.yaw_natural_freq_rad_s,
+            zy=p.yaw_damping,
+            g=p.gravity_m_s2,
+            m=p.mass_kg,
+            att_rate_max=p.att_rate_max_rad_s,
+            yaw_rate_max=p.yaw_rate_max_rad_s,
+            hard_landing_speed=p.hard_landing_speed_m_s,
+            drag_lin_xy=p.drag_linear_xy_per_s,
+            drag_quad_xy=p.drag_quadratic_xy_per_m,
+            drag_lin_z=p.drag_linear_z_per_s,
+            drag_quad_z=p.drag_quadratic_z_per_m,
+            drag=1.0 if p.drag else 0.0,
+            substeps=float(p.substeps),
+        )
+        struct.pack_into(f"{len(native.QUAD_K)}d", self._nqbuf, _QK_OFF, *(float(k[n]) for n in native.QUAD_K))
+        self._nqstep = lib.mflc_quad_substeps
+        self._nq = ctypes.addressof(self._nqbuf)
+        return self._nq
+
     def _apply_action(self, action: Any) -> None:
         tg = self._targets
         if isinstance(action, Mapping):
@@ -543,6 +632,13 @@ class Quadrotor:
             "time_s": self.time_s,
             "thrust_n": self.thrust_n,
         }
+
+
+_QK_OFF = 8 * len(native.QUAD_STATE)  # byte offsets in the compiled step's buffer
+_QIN_OFF = _QK_OFF + 8 * len(native.QUAD_K)
+_QPACK_S = struct.Struct(f"{len(native.QUAD_STATE)}d").pack_into
+_QUNPACK_S = struct.Struct(f"{len(native.QUAD_STATE)}d").unpack_from
+_QPACK_IN = struct.Struct(f"{len(native.QUAD_IN)}d").pack_into
 
 
 def _clip(v: float, lim: float) -> float:
