@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hil_sim.plants.constraints import PlantConfigError
 from hil_sim.sensors import SensorModel
 
 
@@ -83,3 +84,21 @@ def test_rejects_bad_config() -> None:
         SensorModel(2, latency_ticks=1.5)  # type: ignore[arg-type]
     with pytest.raises(ValueError):
         SensorModel(2).apply([1.0, 2.0, 3.0])
+
+
+def test_the_callers_array_is_never_changed_and_the_parameters_are_read_only() -> None:
+    m = SensorModel(3, noise_std=[0.1, 0.0, 0.2], quant_step=[0.0, 0.5, 0.0], latency_ticks=[0, 1, 0], seed=3)
+    x = np.array([0.26, 0.74, -1.0])
+    for _ in range(3):
+        out = m.apply(x)
+        assert out is not x
+        assert x.tolist() == [0.26, 0.74, -1.0]
+        out[:] = 99.0  # the result is the caller's: changing it does not reach the latency line
+    assert m.apply(x)[1] == 0.5  # one tick late: the 0.74 fed before, quantised, not the 99 written into a result
+    with pytest.raises(ValueError):
+        m.noise_std[0] = 1.0  # in place: refused (the flags the model keeps would go stale)
+    m.noise_std = 0.0  # replaced: checked, and the model follows
+    m.quant_step = None
+    assert m.apply(x).tolist() == x.tolist()
+    with pytest.raises(PlantConfigError):
+        m.noise_std = [-1.0, 0.0, 0.0]
