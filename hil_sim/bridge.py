@@ -699,7 +699,9 @@ class RobotBridge(_Bridge):
         """The sensor frame for this tick, from the tracked pose."""
         seen = self.sensors.apply(self.tracked) if self.sensors is not None else self.tracked
         pose = (float(seen[0]), float(seen[1]), wrap_angle(float(seen[2])))
-        seen_obs = nearest_obstacles(pose, self.plant.field, self.plant.params.body_radius_m, edges=self.field_edges)
+        seen_obs = nearest_obstacles(
+            pose, self.plant.field, self.plant.params.body_radius_m, edges=self.field_edges, k=self.obstacles
+        )
         flags = (_ROBOT_DONE if self.command is None else 0) | (_ROBOT_COLLISION if self.collision else 0)
         # no obstacle (or one beyond the frame's range): as far as the frame can say
         near = [(min(max(o.clearance_m, 0.0), OBSTACLE_FAR_M), o.bearing_rad) for o in seen_obs[: self.obstacles]]
@@ -748,7 +750,9 @@ class RobotBridge(_Bridge):
             else:
                 self.command = None
         x0, y0, h0 = (float(q) for q in self.plant.pose)
-        obs, _, terminated, truncated, info = self.plant.step_tick(v, w)
+        # with the external tracker the robot's own measurement is not read: not drawn either
+        external = self.tracker is not None and self.pose_filter is not None
+        obs, _, terminated, truncated, info = self.plant.step_tick(v, w, measure=not external)
         if rotating:
             self._rotated += abs(float(self.plant.pose[2]) - h0)
         else:

@@ -239,32 +239,41 @@ def nearest_obstacle_or_edge(
 
 
 def nearest_obstacles(
-    pose: Sequence[float] | np.ndarray, field_map: FieldMap, body_radius_m: float = 0.19, *, edges: bool = False
+    pose: Sequence[float] | np.ndarray,
+    field_map: FieldMap,
+    body_radius_m: float = 0.19,
+    *,
+    edges: bool = False,
+    k: int | None = None,
 ) -> list[ObstacleInfo]:
     """Every obstacle (and with ``edges`` the four field edges, as in :func:`nearest_obstacle_or_edge`) seen from
-    ``pose``, nearest first (ties in map order, the edges after the obstacles)."""
-    out = []
+    ``pose``, nearest first (ties in map order, the edges after the obstacles); with ``k`` only the ``k`` nearest
+    (the same values: the others' bearings are not computed)."""
+    # (clearance, index, dx, dy, the edge's bearing in the world or None for an obstacle's atan2)
+    cands: list[tuple[float, int, float, float, float | None]] = []
     for i, o in enumerate(field_map.obstacles):
         dx, dy = o.x_m - pose[0], o.y_m - pose[1]
-        out.append(
-            ObstacleInfo(
-                math.hypot(dx, dy) - o.r_m - body_radius_m, wrap_angle(math.atan2(dy, dx) - pose[2]), dx, dy, i
-            )
-        )
+        cands.append((math.hypot(dx, dy) - o.r_m - body_radius_m, i, dx, dy, None))
     if edges:
         x0, x1, y0, y1 = field_map.bounds_m
         px, py = float(pose[0]), float(pose[1])
-        for i, (d, ang, dx, dy) in enumerate(
-            (
-                (px - x0, math.pi, x0 - px, 0.0),
-                (x1 - px, 0.0, x1 - px, 0.0),
-                (py - y0, -math.pi / 2, 0.0, y0 - py),
-                (y1 - py, math.pi / 2, 0.0, y1 - py),
-            )
-        ):
-            out.append(ObstacleInfo(d - body_radius_m, wrap_angle(ang - float(pose[2])), dx, dy, -1 - i))
-    out.sort(key=lambda o: o.clearance_m)  # stable: equal clearances keep map order
-    return out
+        cands.append((px - x0 - body_radius_m, -1, x0 - px, 0.0, math.pi))
+        cands.append((x1 - px - body_radius_m, -2, x1 - px, 0.0, 0.0))
+        cands.append((py - y0 - body_radius_m, -3, 0.0, y0 - py, -math.pi / 2))
+        cands.append((y1 - py - body_radius_m, -4, 0.0, y1 - py, math.pi / 2))
+    cands.sort(key=lambda c: c[0])  # stable: equal clearances keep map order
+    if k is not None:
+        del cands[k:]
+    return [
+        ObstacleInfo(
+            c,
+            wrap_angle(math.atan2(dy, dx) - pose[2]) if ang is None else wrap_angle(ang - float(pose[2])),
+            dx,
+            dy,
+            i,
+        )
+        for c, i, dx, dy, ang in cands
+    ]
 
 
 def _first_contact(px: float, py: float, dx: float, dy: float, cx: float, cy: float, rr: float) -> float | None:
@@ -452,18 +461,22 @@ class MobileRobot:
         out = not self.field.inside(float(self.pose[0]), float(self.pose[1]))
         return hit is not None, hit, out
 
-    def step_tick(self, v_cmd_mps: float, w_cmd_radps: float) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """One 10 ms tick with forward speed and turn-rate commands (limits applied)."""
+    def step_tick(
+        self, v_cmd_mps: float, w_cmd_radps: float, *, measure: bool = True
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """One 10 ms tick with forward speed and turn-rate commands (limits applied). ``measure=False``: no
+        ``info["tracked"]`` (None) and no draw from the built-in tracker, for a caller whose poses come from an
+        external tracker."""
         collision, hit, out = self._tick(float(v_cmd_mps), float(w_cmd_radps))
-        info = self._info(collision, hit, out, 1)
+        info = self._info(collision, hit, out, 1, measure)
         return self.observation(), 0.0, out, False, info
 
-    def _info(self, collision: bool, hit: int | None, out: bool, ticks: int) -> dict[str, Any]:
+    def _info(self, collision: bool, hit: int | None, out: bool, ticks: int, measure: bool = True) -> dict[str, Any]:
         return {
             "collision": collision,
             "obstacle": hit,
             "out_of_range": out,
-            "tracked": self.tracker.measure(self.pose),
+            "tracked": self.tracker.measure(self.pose) if measure else None,
             "ticks": ticks,
             "time_s": self.time_s,
             "velocity": (self.v_mps, self.w_radps),
