@@ -208,6 +208,21 @@ else()
   # the loops in libc_min.c must stay loops (GCC would turn them into calls to memcpy/memset)
   set_source_files_properties(port/stm32f405/libc_min.c PROPERTIES
     COMPILE_OPTIONS "-fno-tree-loop-distribute-patterns;-fno-strict-aliasing")
+  # the QEMU test image's port: the link through semihosting instead of the USART (port/stm32f405/link_semihost.c)
+  if(MFLC_BOARD STREQUAL "netduinoplus2")
+    add_library(mflc_port_semihost OBJECT
+      port/stm32f405/startup.c
+      port/stm32f405/port_stm32f405.c
+      port/stm32f405/link_semihost.c
+      port/stm32f405/semihost.c
+      port/stm32f405/libc_min.c)
+    add_dependencies(mflc_port_semihost mflc_board_h)
+    target_compile_definitions(mflc_port_semihost PRIVATE MFLC_LINK_SEMIHOST=1)
+    target_include_directories(mflc_port_semihost PRIVATE ${CMAKE_BINARY_DIR}/generated ${MFLC_FW_DIR}/core/proto)
+    if(MFLC_SIZE_OPT)
+      target_compile_options(mflc_port_semihost PRIVATE -O2)
+    endif()
+  endif()
   if(MFLC_STM32_CCM)
     set(MFLC_LDSCRIPT ${MFLC_FW_DIR}/port/stm32f405/stm32f405_ccm.ld)
   else()
@@ -216,8 +231,12 @@ else()
 endif()
 
 # mflc_add_firmware(<name> <sources...>): one firmware image = port + app sources + core.
+# The port objects are mflc_port's, or those of the library named by MFLC_PORT_OBJECTS where the caller sets it.
 function(mflc_add_firmware name)
-  add_executable(${name} ${ARGN} $<TARGET_OBJECTS:mflc_port>)
+  if(NOT MFLC_PORT_OBJECTS)
+    set(MFLC_PORT_OBJECTS mflc_port)
+  endif()
+  add_executable(${name} ${ARGN} $<TARGET_OBJECTS:${MFLC_PORT_OBJECTS}>)
   target_include_directories(${name} PRIVATE ${MFLC_FW_DIR}/app)
   if(MFLC_HAVE_CORE)
     target_link_libraries(${name} PRIVATE mflc_core)
@@ -279,6 +298,14 @@ else()
     message(STATUS "mflc: no CAN image (mflc_fw_can) for board ${MFLC_BOARD}: it needs hse_hz and CAN1 pins in [can]")
   endif()
   mflc_add_firmware(mflc_selftest ${MFLC_FW_DIR}/app/selftest.c ${MFLC_FW_DIR}/port/stm32f405/link_serial.c)
+  if(TARGET mflc_port_semihost)
+    # QEMU only, for tests and benchmarks: mflc_fw's application with the link through semihosting (connection
+    # qemu-semihost; port/stm32f405/link_semihost.c says why)
+    set(MFLC_PORT_OBJECTS mflc_port_semihost)
+    mflc_add_firmware(mflc_fw_semihost ${MFLC_APP_SOURCES} ${MFLC_FW_DIR}/port/stm32f405/link_serial.c)
+    target_compile_definitions(mflc_fw_semihost PRIVATE ${MFLC_DESIGN_DEFS} MFLC_APP_CAN=0)
+    unset(MFLC_PORT_OBJECTS)
+  endif()
 endif()
 
 # ---- the same application as a shared library inside the host process (connection "inproc",

@@ -196,11 +196,13 @@ def _available(conn: str) -> None:
     else:
         if shutil.which("qemu-system-arm") is None:
             pytest.skip("qemu-system-arm not installed")
-        need(build_dir("stm32") / "mflc_fw.elf", "STM32F405 image")
+        image = "mflc_fw_semihost.elf" if conn == "qemu-semihost" else "mflc_fw.elf"
+        need(build_dir("stm32") / image, "STM32F405 image")
 
 
 @pytest.mark.parametrize("conn", [pytest.param("native", marks=pytest.mark.native),
-                                  pytest.param("qemu", marks=pytest.mark.qemu)])
+                                  pytest.param("qemu", marks=pytest.mark.qemu),
+                                  pytest.param("qemu-semihost", marks=pytest.mark.qemu)])
 def test_lockstep_greedy_decisions(conn: str) -> None:
     _available(conn)
     acts, exps, inputs, table = run_lockstep(conn)
@@ -211,16 +213,19 @@ def test_lockstep_greedy_decisions(conn: str) -> None:
 @pytest.mark.qemu
 @pytest.mark.native
 def test_native_and_qemu_agree_bit_for_bit() -> None:
-    for conn in ("native", "qemu"):
+    """The native process, the STM32F405 image on its USART and the QEMU test image on semihosting."""
+    conns = ("native", "qemu", "qemu-semihost")
+    for conn in conns:
         _available(conn)
     runs = {}
-    for conn in ("native", "qemu"):
+    for conn in conns:
         if conn not in _RESULTS:
             acts, exps, inputs, table = run_lockstep(conn)
             check_run(acts, exps, inputs, table)
             _RESULTS[conn] = (acts, exps)
         runs[conn] = _RESULTS[conn]
     n_acts, n_exps = runs["native"]
-    q_acts, q_exps = runs["qemu"]
-    assert n_acts == q_acts
-    assert n_exps == q_exps
+    for conn in conns[1:]:
+        q_acts, q_exps = runs[conn]
+        assert n_acts == q_acts, conn
+        assert n_exps == q_exps, conn

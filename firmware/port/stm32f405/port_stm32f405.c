@@ -428,8 +428,22 @@ uint32_t port_millis(void)
 }
 
 /* noinline: with LTO it would vanish into the main loop, and bench/insn_per_tick.py accounts by symbol */
+#if MFLC_LINK_SEMIHOST
+void link_semihost_wait(void); /* link_semihost.c */
+#endif
+
 __attribute__((noinline)) void port_idle(void)
 {
+#if MFLC_LINK_SEMIHOST
+    /* the QEMU test image: the wait for input is the host's SYS_READ (a SysTick period that came first wins) */
+    if (port_wake) {
+        port_wake = 0;
+        return;
+    }
+    link_semihost_wait();
+    port_wake = 0;
+    return;
+#endif
     /* Interrupts off, check, WFI (wakes on a pending interrupt even while masked), interrupts on (the
      * interrupt runs), check again: nothing can slip in between a check and the sleep, and the bytes of a
      * frame before its delimiter cost an interrupt each, not a pass of the main loop. */

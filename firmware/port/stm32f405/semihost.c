@@ -10,7 +10,7 @@
 volatile uint8_t semihost_absent;
 
 /* r0 = operation, r1 = argument (pointer or value); result in r0 (-1 when trapped without a host). */
-static int32_t semihost_call(int32_t op, uintptr_t arg)
+int32_t semihost_call(int32_t op, uintptr_t arg)
 {
     register int32_t r0 __asm__("r0") = op;
     register uintptr_t r1 __asm__("r1") = arg;

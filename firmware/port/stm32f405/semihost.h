@@ -9,6 +9,10 @@
 
 #include <stdint.h>
 
+/* One semihosting operation: r0 = op, r1 = arg (a value or the address of its parameter block); returns r0
+ * (-1 when trapped without a host). */
+int32_t semihost_call(int32_t op, uintptr_t arg);
+
 /* Write a NUL-terminated string to the host's console (SYS_WRITE0); no-op without a host. */
 void semihost_write0(const char *s);
 

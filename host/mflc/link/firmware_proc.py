@@ -412,9 +412,13 @@ class QemuFirmware(FirmwareProcess):
         serial_index: int = 0,
     ) -> None:
         super().__init__()
-        if link not in ("unix", "tcp", "pty"):
-            raise FirmwareError(f"link must be 'unix', 'tcp' or 'pty', not {link!r}")
-        self.image = Path(image) if image is not None else stm32_build_dir() / "mflc_fw.elf"
+        if link not in ("unix", "tcp", "pty", "semihost"):
+            raise FirmwareError(f"link must be 'unix', 'tcp', 'pty' or 'semihost', not {link!r}")
+        if link == "semihost" and not connect:
+            raise FirmwareError("the semihosting link is this helper's own (connect=False needs unix, tcp or pty)")
+        self.link = link
+        default = "mflc_fw_semihost.elf" if link == "semihost" else "mflc_fw.elf"
+        self.image = Path(image) if image is not None else stm32_build_dir() / default
         if not self.image.exists():
             raise FirmwareError(
                 f"STM32F405 image not built: {self.image}; build it (tools/build.sh in a checkout) "
@@ -427,7 +431,18 @@ class QemuFirmware(FirmwareProcess):
             )
         self._tmpdir = tempfile.TemporaryDirectory(prefix="mflc-qemu-")
         self.socket_path = os.path.join(self._tmpdir.name, "uart.sock")
-        if link == "pty":
+        if link == "semihost":
+            # the image opens "link.in" and "link.out" in QEMU's working directory (link_semihost.c): two named
+            # pipes, opened here read-write so that neither open waits for the other side
+            chardev = "null,id=s0"
+            fifo_in = os.path.join(self._tmpdir.name, "link.in")
+            fifo_out = os.path.join(self._tmpdir.name, "link.out")
+            os.mkfifo(fifo_in)
+            os.mkfifo(fifo_out)
+            self._wfd = os.open(fifo_in, os.O_RDWR)
+            self._rfd = os.open(fifo_out, os.O_RDWR)
+            self.url = self._tmpdir.name
+        elif link == "pty":
             chardev = "pty,id=s0"
         elif link == "tcp":
             self.tcp_port = _free_tcp_port()
@@ -445,7 +460,7 @@ class QemuFirmware(FirmwareProcess):
             "-monitor",
             "none",
             "-kernel",
-            str(self.image),
+            str(self.image.resolve()),
             "-chardev",
             chardev,
             *[
@@ -464,6 +479,9 @@ class QemuFirmware(FirmwareProcess):
         self.argv = argv
         try:
             # QEMU names the pty on stdout: with a pty link stdout joins the stderr that is read
+            if link == "semihost":
+                self._start(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, cwd=self._tmpdir.name)
+                return
             if link == "pty":
                 self._start(argv, stdin=subprocess.DEVNULL, merge_stdout=True)
             else:

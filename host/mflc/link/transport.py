@@ -5,6 +5,7 @@
 | ``native`` / ``native:PATH`` | start the native firmware process (build/native/mflc_fw) on a pipe |
 | ``inproc`` / ``inproc:PATH`` | the native firmware's application as a library in this process (mflc.link.inproc): no process switch per tick |
 | ``qemu`` / ``qemu:ELF`` | start the STM32F405 image in qemu-system-arm (netduinoplus2) on a unix socket |
+| ``qemu-semihost`` / ``qemu-semihost:ELF`` | the QEMU test image ``mflc_fw_semihost.elf``: the same application, its link through semihosting on two named pipes instead of USART1 (lockstep only; ``firmware/port/stm32f405/link_semihost.c``) |
 | ``/dev/ttyACM0``, ``COM3``, ``serial:/dev/ttyUSB0?baud=921600`` | a serial device (pyserial) |
 | ``socket://HOST:PORT``, ``rfc2217://...``, ``loop://`` | any pyserial URL |
 | ``pty:/dev/pts/N`` | a pseudo-terminal (pyserial) |
@@ -77,8 +78,10 @@ class ProcessTransport(Transport):
     def __init__(self, proc: Any) -> None:
         self.proc = proc
         self._fd = proc.fileno()
-        # QEMU's USART takes about 14 us per received byte (docs/BENCHMARKS.md); the native process is a pipe
-        self.byte_time_s = 15e-6 if type(proc).__name__ == "QemuFirmware" else 0.0
+        # QEMU's USART takes about 14 us per received byte (docs/BENCHMARKS.md); the native process is a pipe, and
+        # so, in effect, is the QEMU test image's semihosting link
+        usart = type(proc).__name__ == "QemuFirmware" and getattr(proc, "link", "") != "semihost"
+        self.byte_time_s = 15e-6 if usart else 0.0
 
     def write(self, data: bytes) -> None:
         try:
@@ -89,6 +92,11 @@ class ProcessTransport(Transport):
     def read(self, timeout: float) -> bytes:
         r, _, _ = select.select([self._fd], [], [], timeout)
         if not r:
+            if self.proc.returncode is not None:  # a link this side also holds open (named pipes) sees no EOF
+                raise LinkError(
+                    f"firmware process ended (status {self.proc.returncode}); "
+                    f"stderr: {self.proc.stderr_text()[-500:]!r}"
+                )
             return b""
         try:
             data = os.read(self._fd, 65536)
@@ -401,14 +409,17 @@ def open_transport(conn: str, **kw: Any) -> Transport:
     scheme = conn.split(":", 1)[0]
     if scheme in _SCHEMES:
         return _SCHEMES[scheme](conn, **kw)
-    if conn == "qemu" or conn.startswith("qemu:"):
+    if scheme in ("qemu", "qemu-semihost"):
         from mflc.link.firmware_proc import FirmwareError, QemuFirmware
 
         path = conn.split(":", 1)[1] if ":" in conn else None
+        link = "semihost" if scheme == "qemu-semihost" else "unix"
         try:
             # lockstep does not need QEMU's icount (results are bit-identical either way: the frames tick the
             # firmware, not its SysTick), and without it QEMU exchanges frames 1.4-2.5x faster
-            return ProcessTransport(QemuFirmware(image=path, pin_cpu=kw.get("pin_cpu"), icount=kw.get("icount")))
+            return ProcessTransport(
+                QemuFirmware(image=path, pin_cpu=kw.get("pin_cpu"), icount=kw.get("icount"), link=link)
+            )
         except (FirmwareError, OSError) as e:
             raise LinkError(f"cannot start the QEMU firmware image: {e}") from e
     if conn.startswith("can:"):
