@@ -389,3 +389,60 @@ def test_the_robot_and_the_drone_through_a_noisy_line_learn_the_clean_tables(nat
     assert len(clean["firmware_tables_crc32"]) >= 2
     assert noisy["firmware_tables_crc32"] == clean["firmware_tables_crc32"]
     assert json.loads((rn / "trials.json").read_text()) == json.loads((rc / "trials.json").read_text())
+
+
+class _Late(Transport):
+    """Loses nothing, but holds the replies to every `every`-th write for `late_s` (a link with a long tail, as
+    QEMU's USART has); declares `floor` as its least lockstep retry timeout."""
+
+    def __init__(self, inner: Transport, every: int, late_s: float, floor: float) -> None:
+        import time
+
+        self.inner, self.every, self.late_s, self.clock = inner, every, late_s, time
+        self.step_rto_min_s = floor
+        self.writes, self.release, self.held = 0, 0.0, bytearray()
+
+    def write(self, data: bytes) -> None:
+        self.writes += 1
+        if self.writes % self.every == 0:
+            self.release = max(self.release, self.clock.monotonic() + self.late_s)
+        self.inner.write(data)
+
+    def read(self, timeout: float) -> bytes:
+        now = self.clock.monotonic()
+        end = now + timeout
+        while True:
+            held = self.release > now  # replies now in flight are held until the release time
+            self.held += self.inner.read(max(0.0, (min(end, self.release) if held else end) - now))
+            now = self.clock.monotonic()
+            if self.held and now >= self.release:
+                data, self.held = bytes(self.held), bytearray()
+                return data
+            if now >= end:
+                return b""
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+@pytest.mark.parametrize("floor", [0.0, 0.05])
+def test_a_late_but_lossless_link_is_not_flooded_with_resends(native: str, floor: float) -> None:
+    """One reply in 10 comes 20 ms late. The adaptive timeout learns only from answers that were not resent
+    (Karn), so without a floor it stays near the fast round trips and every late tick is sent again; a transport
+    that declares a floor above its tail (QEMU's USART: ProcessTransport) is waited for instead. Both runs tick
+    the same."""
+    from mflc.link.transport import open_transport
+
+    fw = FirmwareClient(_Late(open_transport(native), every=10, late_s=0.02, floor=floor))
+    try:
+        fw.hello()
+        fw.set_params({"failsafe_ticks": 100000, "d1_renew_ticks": 1 | 3 << 16})
+        fw.set_mode(M.Mode.LOCKSTEP, M.Policy.ROULETTE, seed=5)
+        rows = [fw.step_cart(k, x, xd, th, w)[0] for k, (x, xd, th, w) in enumerate(_inputs(200))]
+        assert [a.tick for a in rows] == list(range(200))
+        if floor:
+            assert fw.stats.timeouts == 0 and fw.stats.sensor_resends == 0
+        else:
+            assert fw.stats.timeouts >= 10  # (of about 20 late ticks)
+    finally:
+        fw.close()

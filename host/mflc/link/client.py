@@ -162,7 +162,7 @@ class FirmwareClient:
         self._exp_next = 0  # sequence id of the next EXPERIENCE record expected
         self._exp_hold: dict[int, M.ExperienceMsg] = {}
         self._acks_seen: deque[tuple[int, int, int]] = deque(maxlen=32)
-        self._rto_step = _Rto(0.02, STEP_RTO_MIN_S)
+        self._rto_step = _Rto(0.02, max(STEP_RTO_MIN_S, float(getattr(self.t, "step_rto_min_s", 0.0))))
         self._rto_ctl = _Rto(0.1, CTL_RTO_MIN_S)
         self._byte_err = 0.0  # estimated probability that a byte is corrupted on the line (chunk sizes)
         self._rx_err_seen = self._rx.error_count

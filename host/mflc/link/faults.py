@@ -239,6 +239,7 @@ class FaultTransport(Transport):
         self.inner = inner
         self.faults = faults
         self.byte_time_s = inner.byte_time_s
+        self.step_rto_min_s = inner.step_rto_min_s
         self.counts: Counter[str] = Counter()
         self._up = _Direction(faults.up, random.Random(f"{faults.seed}:up"), self.counts, "up")
         self._down = _Direction(faults.down, random.Random(f"{faults.seed}:down"), self.counts, "down")

@@ -52,6 +52,9 @@ class Transport(ABC):
     is_message_based = False
     #: seconds one byte takes on the line (0: a pipe or socket on this machine); retry timeouts allow for it
     byte_time_s = 0.0
+    #: the least time a lockstep step waits before it sends its sensor frame again (the client's adaptive timeout
+    #: never goes below it): a link that loses nothing but answers late now and then sets it above its tail
+    step_rto_min_s = 0.0
 
     @abstractmethod
     def write(self, data: bytes) -> None:
@@ -82,6 +85,11 @@ class ProcessTransport(Transport):
         # so, in effect, is the QEMU test image's semihosting link
         usart = type(proc).__name__ == "QemuFirmware" and getattr(proc, "link", "") != "semihost"
         self.byte_time_s = 15e-6 if usart else 0.0
+        # QEMU's USART on a local socket loses nothing, but its round trip has a long tail (the vCPU thread woken
+        # per byte): an adaptive timeout below the tail resends, every resent frame costs QEMU its bytes again
+        # and delays the next tick, and the resends feed on themselves (measured 18 December: 66 lockstep ticks
+        # per second with the client's own floor, 885 with this one, the same tables; docs/BENCHMARKS.md)
+        self.step_rto_min_s = 0.01 if usart else 0.0
 
     def write(self, data: bytes) -> None:
         try:
