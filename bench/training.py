@@ -33,8 +33,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--experiments", nargs="*", default=DEFAULT)
     ap.add_argument("--trials", type=int, default=None,
                     help="run only N trials and extrapolate the full schedule (default: the full schedule)")
-    ap.add_argument("--on", nargs="*", default=["native", "inproc", "qemu"],
-                    help="firmware: native (process on a pipe), inproc (the same application in this process), qemu")
+    ap.add_argument("--on", nargs="*", default=["native", "inproc", "qemu", "qemu-semihost"],
+                    help="firmware: native (process on a pipe), inproc (the same application in this process), qemu "
+                         "(the STM32F405 image), qemu-semihost (the QEMU test image on semihosting)")
     a = ap.parse_args(argv)
     out: list[dict] = []
     cpu = sorted(os.sched_getaffinity(0))[-1]
