@@ -173,6 +173,34 @@ def test_a_repeated_sensor_frame_is_answered_not_run_again(native: str) -> None:
     assert run(30) == run(None)
 
 
+def test_a_late_copy_of_an_answered_request_is_not_taken_for_its_answer(native: str) -> None:
+    """A copy of an EXP_REQUEST the firmware answered (OK) arrives late, after its records left the ring: the
+    firmware answers it again, now with RANGE. That second answer is to a request the host has settled; it is
+    counted as stale and the run goes on (CI once failed a noisy run on exactly this)."""
+    from mflc.protocol.framing import encode_frame
+
+    with open_firmware(native) as fw:
+        fw.set_params({"failsafe_ticks": 100000, "d1_renew_ticks": 1 | 3 << 16, "d1_renewal_limit": 0})
+        fw.set_mode(M.Mode.LOCKSTEP, M.Policy.ROULETTE, seed=5)
+        inputs = _inputs(200)
+        for k in range(6):
+            fw.step_cart(k, *inputs[k])
+        req = M.ExpRequestMsg(from_seq=0)
+        ack = fw.request(req, M.AckMsg, "EXP_REQUEST")
+        assert ack.code == M.Error.OK
+        late = encode_frame(req)  # the same frame, its seq as sent
+        k = 6
+        while fw._exp_next < 40:  # the ring (16 records) has moved well past record 0
+            fw.step_cart(k, *inputs[k])
+            k += 1
+        stale = fw.stats.stale_replies
+        fw.t.write(late)
+        for j in range(k, k + 5):
+            act, _ = fw.step_cart(j, *inputs[j])
+            assert act.tick == j
+        assert fw.stats.stale_replies == stale + 1
+
+
 class _DropNth(Transport):
     """Drops the frames written in the calls `drop` (0-based) to the inner transport: a request lost for sure."""
 

@@ -54,6 +54,7 @@ EXP_HOLD_MAX = 64
 REDUNDANT_ON, REDUNDANT_OFF = 0.05, 0.01
 
 _ACK_OK = int(M.Error.OK)
+_MSG_TABLE_CHUNK = M.TableChunkMsg.ID
 _ACK_SEQUENCE = int(M.Error.SEQUENCE)
 
 
@@ -161,7 +162,8 @@ class FirmwareClient:
         self._bad = False  # a frame was lost on the line (either direction) since the last send
         self._exp_next = 0  # sequence id of the next EXPERIENCE record expected
         self._exp_hold: dict[int, M.ExperienceMsg] = {}
-        self._acks_seen: deque[tuple[int, int, int]] = deque(maxlen=32)
+        #: the requests answered lately (seq, msg id, chunk offset): the firmware repeats answers up to 64 seqs back
+        self._acks_seen: deque[tuple[int, int, int]] = deque(maxlen=128)
         self._rto_step = _Rto(0.02, max(STEP_RTO_MIN_S, float(getattr(self.t, "step_rto_min_s", 0.0))))
         self._rto_ctl = _Rto(0.1, CTL_RTO_MIN_S)
         self._byte_err = 0.0  # estimated probability that a byte is corrupted on the line (chunk sizes)
@@ -298,7 +300,12 @@ class FirmwareClient:
                     self._confirm((m.detail - 1) & 0xFFFF)  # type: ignore[attr-defined]
                     self._nak_from = m.detail & 0xFFFF  # type: ignore[attr-defined]
                     continue
-                key = (m.seq, m.msg_id, m.code)  # type: ignore[attr-defined]
+                # A request has one answer: a later ACK for the same request is a late copy's (the firmware
+                # answers a repeated request again, from its state now: an EXP_REQUEST it answered OK may get
+                # RANGE once its records have left the ring). TABLE_CHUNKs share their TABLE_BEGIN's seq, so
+                # each chunk's offset is its own key.
+                mid = m.msg_id  # type: ignore[attr-defined]
+                key = (m.seq, mid, m.detail if mid == _MSG_TABLE_CHUNK else -1)  # type: ignore[attr-defined]
                 if key in self._acks_seen:
                     self.stats.stale_replies += 1
                     continue
