@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -29,3 +32,12 @@ def need(path: Path, what: str) -> Path:
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return ROOT
+
+
+def train_cli(exp: str, firmware: str, runs: Path, *sets: str, env: dict[str, str] | None = None) -> dict:
+    """`mflc train EXP --firmware FIRMWARE` in a subprocess with its runs under `runs`: the run's results.json."""
+    env = {**os.environ, "MFLC_RUNS": str(runs), **(env or {})}
+    cmd = [sys.executable, "-m", "mflc.cli", "train", exp, "--firmware", firmware, "--no-progress", *sets]
+    subprocess.run(cmd, check=True, cwd=ROOT, env=env, capture_output=True, timeout=900)
+    (res,) = runs.glob(f"{exp}/*/results.json")
+    return json.loads(res.read_text())

@@ -9,12 +9,8 @@ then learns the same table with either loop.
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import random
-import subprocess
-import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import replace
@@ -23,12 +19,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import train_cli
 from hil_sim.plants import native
 from hil_sim.plants.cart_pendulum import CartPendulum
 from hil_sim.plants.constraints import Constraints, TipBox
 from hil_sim.plants.quadrotor import Quadrotor, QuadrotorParams
 
-ROOT = Path(__file__).resolve().parents[2]
 
 
 @contextmanager
@@ -152,14 +148,6 @@ def test_the_quadrotor_steps_the_same_bits(params: QuadrotorParams) -> None:
         assert any(i["hard_landing"] for i in infos)
 
 
-def _train(exp: str, plants: str, runs: Path, *sets: str) -> dict:
-    env = {**os.environ, "MFLC_RUNS": str(runs), "MFLC_PLANTS": plants}
-    cmd = [sys.executable, "-m", "mflc.cli", "train", exp, "--firmware", "inproc", "--no-progress", *sets]
-    subprocess.run(cmd, check=True, cwd=ROOT, env=env, capture_output=True, timeout=900)
-    (res,) = runs.glob(f"{exp}/*/results.json")
-    return json.loads(res.read_text())
-
-
 @pytest.mark.parametrize(
     "exp, sets",
     [
@@ -169,8 +157,8 @@ def _train(exp: str, plants: str, runs: Path, *sets: str) -> dict:
     ids=["cart", "drone"],
 )
 def test_a_training_run_learns_the_same_table_with_either_loop(tmp_path: Path, exp: str, sets: tuple[str, ...]) -> None:
-    fast = _train(exp, "", tmp_path / "compiled", *sets)
-    ref = _train(exp, "python", tmp_path / "python", *sets)
+    fast = train_cli(exp, "inproc", tmp_path / "compiled", *sets, env={"MFLC_PLANTS": ""})
+    ref = train_cli(exp, "inproc", tmp_path / "python", *sets, env={"MFLC_PLANTS": "python"})
     assert fast["firmware_table_crc32"] == ref["firmware_table_crc32"]
     assert fast.get("firmware_tables_crc32") == ref.get("firmware_tables_crc32")
     assert fast["ticks"] == ref["ticks"] and fast["ticks"] > 0

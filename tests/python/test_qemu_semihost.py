@@ -9,23 +9,19 @@ table's CRC), and a QEMU that dies under the link is an error, not a hang.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from conftest import build_dir, need
+from conftest import build_dir, need, train_cli
 from mflc.errors import LinkError
 from mflc.link.client import open_firmware
 from mflc.link.transport import open_transport
 
-ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.qemu
 
 
@@ -34,14 +30,6 @@ def _image() -> None:
     if shutil.which("qemu-system-arm") is None:
         pytest.skip("qemu-system-arm not installed")
     need(build_dir("stm32") / "mflc_fw_semihost.elf", "QEMU semihosting test image")
-
-
-def _train(exp: str, firmware: str, runs: Path, *sets: str) -> dict:
-    env = {**os.environ, "MFLC_RUNS": str(runs)}
-    cmd = [sys.executable, "-m", "mflc.cli", "train", exp, "--firmware", firmware, "--no-progress", *sets]
-    subprocess.run(cmd, check=True, cwd=ROOT, env=env, capture_output=True, timeout=900)
-    (res,) = runs.glob(f"{exp}/*/results.json")
-    return json.loads(res.read_text())
 
 
 @pytest.mark.parametrize(
@@ -59,8 +47,8 @@ def _train(exp: str, firmware: str, runs: Path, *sets: str) -> dict:
     ids=["d1", "d2-lean", "d2-drone", "d3"],
 )
 def test_every_design_learns_the_in_process_tables(tmp_path: Path, exp: str, sets: tuple[str, ...]) -> None:
-    ref = _train(exp, "inproc", tmp_path / "inproc", *sets)
-    got = _train(exp, "qemu-semihost", tmp_path / "semihost", *sets)
+    ref = train_cli(exp, "inproc", tmp_path / "inproc", *sets)
+    got = train_cli(exp, "qemu-semihost", tmp_path / "semihost", *sets)
     assert got["firmware_table_crc32"] == ref["firmware_table_crc32"]
     assert got.get("firmware_tables_crc32") == ref.get("firmware_tables_crc32")
     assert got["ticks"] == ref["ticks"] > 0
