@@ -42,6 +42,7 @@ BENCHES = {
     "can_bus": (None, lambda q: ["--ticks", "100", "--runs", "2"] if q else []),
     "can_chapter2": (None, lambda q: ["--trials", "10"] if q else []),
     "gcs": (None, lambda q: ["--runs", "1"] if q else []),
+    "mavlink_tick": (None, lambda q: ["--n", "3000"] if q else []),
     # the seeds' whole schedules: tens of minutes each (--quick: a short part of each)
     "chapter2_seeds": (None, lambda q: ["--seeds", "2001-2002", "--experiments", "d1_subject2_p8m8"] if q else []),
     "chapter3_3": (None, lambda q: ["--episodes", "20", "--targets", "2"] if q else ["--firmware", "inproc"]),
