@@ -44,6 +44,23 @@ static double wrap_angle(double th)
 
 enum { CART_OK = 0, CART_CONSTRAINT_CART = 1, CART_CONSTRAINT_TIP = 2 };
 
+/* The constants of the equations of motion over one control period (CartPendulum._k and the held voltage). */
+typedef struct {
+    double a11, a22, a1122, mL, mLg, kd_tot, c, kvv;
+} cart_dyn;
+
+/* The cart's and the pole's accelerations (*a, *b) at the pole angle's sine and cosine (sn, cs) and the
+ * velocities (xd, w): the 2x2 mass matrix solved by Cramer's rule, the operations of the Python loop's stage. */
+static inline void cart_accel(const cart_dyn *d, double sn, double cs, double xd, double w, double *a, double *b)
+{
+    const double a12 = d->mL * cs;
+    const double r1 = d->kvv - d->kd_tot * xd + d->mL * w * w * sn;
+    const double r2 = d->mLg * sn - d->c * w;
+    const double det = d->a1122 - a12 * a12;
+    *a = (d->a22 * r1 - a12 * r2) / det;
+    *b = (d->a11 * r2 - a12 * r1) / det;
+}
+
 /* One control period at the held voltage v (already saturated) on k->st. Returns the first soft constraint hit
  * at a substep's end (0 none, 1 cart, 2 tip). */
 int mflc_cart_step(const mflc_cart_k *k, double v)
@@ -52,43 +69,19 @@ int mflc_cart_step(const mflc_cart_k *k, double v)
     double x = st[0], xd = st[1], th = st[2], w = st[3];
     const double h = k->h;
     const double hh = 0.5 * h, h6 = h / 6.0;
-    const double a11 = k->a11, a22 = k->a22, mL = k->mL, mLg = k->mLg, kd_tot = k->kd_tot, c = k->c;
-    const double kvv = k->kv * v;
-    const double a1122 = a11 * a22;
+    const cart_dyn d = {k->a11, k->a22, k->a11 * k->a22, k->mL, k->mLg, k->kd_tot, k->c, k->kv * v};
     const int has_constraints = k->has_interval || k->n_boxes > 0;
     int constraint = CART_OK;
     double sn0 = sin(th), cs0 = cos(th);
     for (int32_t i = 0; i < k->substeps; i++) {
-        double a12 = mL * cs0;
-        double sn = sn0, cs;
-        double r1 = kvv - kd_tot * xd + mL * w * w * sn;
-        double r2 = mLg * sn - c * w;
-        double det = a1122 - a12 * a12;
-        const double a1 = (a22 * r1 - a12 * r2) / det, b1 = (a11 * r2 - a12 * r1) / det;
+        double a1, b1, a2, b2, a3, b3, a4, b4; /* RK4's four stages */
+        cart_accel(&d, sn0, cs0, xd, w, &a1, &b1);
         const double xd2 = xd + hh * a1, w2 = w + hh * b1;
-        sn = sin(th + hh * w);
-        cs = cos(th + hh * w);
-        a12 = mL * cs;
-        r1 = kvv - kd_tot * xd2 + mL * w2 * w2 * sn;
-        r2 = mLg * sn - c * w2;
-        det = a1122 - a12 * a12;
-        const double a2 = (a22 * r1 - a12 * r2) / det, b2 = (a11 * r2 - a12 * r1) / det;
+        cart_accel(&d, sin(th + hh * w), cos(th + hh * w), xd2, w2, &a2, &b2);
         const double xd3 = xd + hh * a2, w3 = w + hh * b2;
-        sn = sin(th + hh * w2);
-        cs = cos(th + hh * w2);
-        a12 = mL * cs;
-        r1 = kvv - kd_tot * xd3 + mL * w3 * w3 * sn;
-        r2 = mLg * sn - c * w3;
-        det = a1122 - a12 * a12;
-        const double a3 = (a22 * r1 - a12 * r2) / det, b3 = (a11 * r2 - a12 * r1) / det;
+        cart_accel(&d, sin(th + hh * w2), cos(th + hh * w2), xd3, w3, &a3, &b3);
         const double xd4 = xd + h * a3, w4 = w + h * b3;
-        sn = sin(th + h * w3);
-        cs = cos(th + h * w3);
-        a12 = mL * cs;
-        r1 = kvv - kd_tot * xd4 + mL * w4 * w4 * sn;
-        r2 = mLg * sn - c * w4;
-        det = a1122 - a12 * a12;
-        const double a4 = (a22 * r1 - a12 * r2) / det, b4 = (a11 * r2 - a12 * r1) / det;
+        cart_accel(&d, sin(th + h * w3), cos(th + h * w3), xd4, w4, &a4, &b4);
         x += h6 * (xd + 2.0 * xd2 + 2.0 * xd3 + xd4);
         th += h6 * (w + 2.0 * w2 + 2.0 * w3 + w4);
         xd += h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
