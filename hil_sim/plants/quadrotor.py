@@ -408,6 +408,8 @@ class Quadrotor:
         nq = self._nq if self._nq_key is p else self._native_q()
         if nq:  # the loop below in C (hil_sim/plants/native.c), the same bits
             buf = self._nqbuf
+            # the attributes in native.QUAD_STATE's order, written out (a getattr loop costs a microsecond a step);
+            # test_plants_native compares the trajectories of both loops, which a field out of order would change
             _QPACK_S(
                 buf,
                 0,
