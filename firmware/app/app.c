@@ -406,8 +406,8 @@ int app_table_init(app_t *a, unsigned id, uint8_t kind, uint32_t n_states, uint3
     qc.slot[0] = slot_ptr(id, 0);
     qc.slot[1] = slot_ptr(id, 1);
     qc.slot_bytes = APP_SLOT_BYTES;
-    int rc = qtable_init(&a->store[id], &qc);
-    if (rc < 0) {
+    int rc = qtable_init(a->checking ? NULL : &a->store[id], &qc);
+    if (rc < 0 || a->checking) {
         return rc;
     }
     a->n_states[id] = n_states;
@@ -490,10 +490,12 @@ q16_t app_safe_output(app_t *a, q16_t u, q16_t x, q16_t v, bool running, uint8_t
 static int configure(app_t *a)
 {
     q16_t vlim = P(a, MFLC_PARAM_V_LIMIT);
-    /* the design (re)builds its tables; app_table_init keeps those whose shape did not change. After a failed
-     * configure (a refused parameter's rollback) the count is the last good one's, so the rollback keeps every
-     * table the failed attempt did not rebuild (found by tests/fuzz/fuzz_app.c: a refused d1_dx_min put back the
-     * built-in table, version 0, under the host's learned one) */
+    /* the design (re)builds its tables; app_table_init keeps those whose shape did not change, and a configuration
+     * is checked whole before any table is rebuilt (below). After a failed configure (a refused parameter's
+     * rollback) the count is the last good one's, so the rollback keeps every table (found by
+     * tests/fuzz/fuzz_app.c twice: a refused d1_dx_min put back the built-in table, version 0, under the host's
+     * learned one; a refused switch from D2 lean to D1 had rebuilt table 0 for D1 before D1's controller refused
+     * the configuration) */
     if (a->configured) {
         a->n_tables_before = a->n_tables;
     }
@@ -551,7 +553,14 @@ static int configure(app_t *a)
          * (found by tests/fuzz/fuzz_app.c: D2 lean read D1's bytes as a bool); IDLE restarts it anyway */
         memset(&a->u, 0, sizeof a->u);
     }
-    if ((rc = a->design->configure(a)) < 0) {
+    /* twice: first checking the whole configuration with no table built, then for real (a design's configure is
+     * idempotent), so a configuration refused by its last step has not rebuilt a table on the way */
+    uint8_t n = a->n_tables;
+    a->checking = true;
+    rc = a->design->configure(a);
+    a->checking = false;
+    a->n_tables = n;
+    if (rc < 0 || (rc = a->design->configure(a)) < 0) {
         return rc;
     }
     a->configured = true;

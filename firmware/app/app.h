@@ -177,6 +177,7 @@ typedef struct {
     mflc_msg_t sensor;           /* latest HIL sensor frame (its id selects the member) */
     bool configured;             /* stores and controllers built from the parameters */
     bool keep_tables;            /* configure() keeps the running controllers' state (a gain changed) */
+    bool checking;               /* configure()'s first pass: tables are checked, not built */
     uint8_t n_tables_before;     /* tables built before this configure() (kept when their shape is unchanged) */
     bool guard_release;          /* EPISODE start: release a latched constraint guard at the next tick */
     const app_design_t *design;

@@ -59,7 +59,7 @@ static uint32_t sparse_find(const qtable_store_t *st, uint8_t slot, uint32_t sta
 /* Initialise the store with the built-in table in slot 0. */
 int qtable_init(qtable_store_t *st, const qtable_config_t *cfg)
 {
-    if (st == NULL || cfg == NULL || cfg->slot[0] == NULL || cfg->slot[1] == NULL) return MFLC_ERR_ARG;
+    if (cfg == NULL || cfg->slot[0] == NULL || cfg->slot[1] == NULL) return MFLC_ERR_ARG;
     if (((uintptr_t)cfg->slot[0] & 3u) != 0u || ((uintptr_t)cfg->slot[1] & 3u) != 0u) return MFLC_ERR_ARG;
     if (cfg->kind > QTABLE_KIND_SPARSE || cfg->frac_bits > 15u || cfg->n_states == 0u || cfg->n_actions == 0u ||
         cfg->n_actions > QTABLE_MAX_ACTIONS) {
@@ -70,6 +70,7 @@ int qtable_init(qtable_store_t *st, const qtable_config_t *cfg)
     } else if (cfg->slot_bytes < qtable_sparse_stride(cfg->n_states, cfg->n_actions)) {
         return MFLC_ERR_NOSPACE;
     }
+    if (st == NULL) return MFLC_OK; /* the configuration checked, nothing built */
     memset(st, 0, sizeof *st);
     st->cfg = *cfg;
     for (uint32_t a = 0u; a < QTABLE_MAX_ACTIONS; a++) st->default_row[a] = cfg->initial_value;

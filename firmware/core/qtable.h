@@ -158,7 +158,8 @@ typedef struct {
     int16_t default_row[QTABLE_MAX_ACTIONS]; /* row returned for absent sparse states */
 } qtable_store_t;
 
-/* Initialise the store: slot 0 becomes the active built-in table (version 0, every entry initial_value). */
+/* Initialise the store: slot 0 becomes the active built-in table (version 0, every entry initial_value). With st
+ * NULL only cfg is checked (the same errors, nothing written). */
 MFLC_WARN_UNUSED int qtable_init(qtable_store_t *st, const qtable_config_t *cfg);
 
 /* Rows a slot can hold: n_states for dense, sparse record capacity for sparse. */

@@ -460,6 +460,64 @@ static void test_tables_and_updates(void)
     CHECK(ts != NULL && ts->active_version == 0);
 }
 
+/* A design switch refused by the new design's last check (D1's controller refuses d1_renew_ticks with no upper
+ * bound, which D2 lean never reads) leaves the running design's tables as they were: the configuration is
+ * checked whole before a table is rebuilt (found by the fuzzer: D1's table 0 was built over D2 lean's learned one
+ * before D1 refused, and the rollback then put back D2 lean's built-in table, version 0). */
+static void test_refused_design_switch_keeps_tables(void)
+{
+    fresh();
+    param_set(MFLC_PARAM_DESIGN, MFLC_DESIGN_D2_LEAN, 3);
+    replies();
+    CHECK(reply(MFLC_MSG_PARAM_VALUE) != NULL && A.n_tables == 2);
+    uint32_t size = 2u * A.n_states[0] * A.n_actions[0];
+    static uint8_t img[4096];
+    CHECK(size <= sizeof img);
+    for (uint32_t i = 0; i < size; i++) img[i] = (uint8_t)(i * 5u + 3u);
+    mflc_msg_t b = msg(MFLC_MSG_TABLE_BEGIN);
+    b.u.table_begin.version = 4;
+    b.u.table_begin.n_states = A.n_states[0];
+    b.u.table_begin.n_actions = (uint16_t)A.n_actions[0];
+    b.u.table_begin.frac_bits = (uint8_t)app_param(&A, MFLC_PARAM_FRAC_BITS);
+    b.u.table_begin.disc_hash = A.disc_hash[0];
+    b.u.table_begin.size = size;
+    b.u.table_begin.crc32 = crc32_compute(img, size);
+    b.u.table_begin.seq = 4;
+    feed_msg(&b);
+    for (uint32_t off = 0; off < size; off += 64u) {
+        mflc_msg_t c = msg(MFLC_MSG_TABLE_CHUNK);
+        c.u.table_chunk.offset = off;
+        c.u.table_chunk.seq = 4;
+        c.u.table_chunk.data_len = (uint16_t)(size - off < 64u ? size - off : 64u);
+        memcpy(c.u.table_chunk.data, img + off, c.u.table_chunk.data_len);
+        feed_msg(&c);
+    }
+    mflc_msg_t k = msg(MFLC_MSG_TABLE_COMMIT);
+    k.u.table_commit.seq = 5;
+    feed_msg(&k);
+    cart(0, 0, 31000, 0, 5); /* the table becomes active at a tick boundary */
+    replies();
+    const mflc_table_status_t *ts = query(6);
+    CHECK(ts != NULL && ts->active_version == 4 && ts->active_crc32 == crc32_compute(img, size));
+    param_set(MFLC_PARAM_D1_RENEW_TICKS, 5, 7); /* lo 5, hi 0: accepted while D2 lean runs */
+    replies();
+    CHECK(reply(MFLC_MSG_PARAM_VALUE) != NULL);
+    param_set(MFLC_PARAM_DESIGN, MFLC_DESIGN_D1_SWINGUP, 8);
+    replies();
+    CHECK(reply(MFLC_MSG_ACK) != NULL && reply(MFLC_MSG_ACK)->u.ack.seq == 8 &&
+          reply(MFLC_MSG_ACK)->u.ack.code == MFLC_ERROR_RANGE);
+    CHECK_EQ(app_param(&A, MFLC_PARAM_DESIGN), MFLC_DESIGN_D2_LEAN);
+    ts = query(9);
+    CHECK(ts != NULL && ts->active_version == 4 && ts->active_crc32 == crc32_compute(img, size));
+    /* with the renewal bound back, the switch goes through and builds D1's table */
+    param_set(MFLC_PARAM_D1_RENEW_TICKS, 5 | 40 << 16, 10);
+    param_set(MFLC_PARAM_DESIGN, MFLC_DESIGN_D1_SWINGUP, 11);
+    replies();
+    CHECK_EQ(app_param(&A, MFLC_PARAM_DESIGN), MFLC_DESIGN_D1_SWINGUP);
+    ts = query(12);
+    CHECK(ts != NULL && ts->active_version == 0 && A.n_states[0] == 165u && A.n_actions[0] == 9u);
+}
+
 static void test_bad_frames_reported(void)
 {
     fresh();
@@ -659,6 +717,7 @@ int main(void)
     RUN_TEST(test_idempotent_ticks);
     RUN_TEST(test_experience_ring);
     RUN_TEST(test_tables_and_updates);
+    RUN_TEST(test_refused_design_switch_keeps_tables);
     RUN_TEST(test_bad_frames_reported);
     RUN_TEST(test_clock_bound_in_lockstep);
     RUN_TEST(test_can_link);
