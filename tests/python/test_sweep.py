@@ -30,24 +30,34 @@ TRIALS = 6
 VICTIM = ("d1_subject2_p8m8", 3)  # the task whose worker is killed
 
 
+def _has_child(pid: int) -> bool:
+    """The process has a child (Linux: /proc/PID/task/PID/children); True where that cannot be read."""
+    try:
+        return bool(Path(f"/proc/{pid}/task/{pid}/children").read_text().split())
+    except OSError:
+        return True
+
+
 def _kill_when_running(run_dir: Path, killed: dict, stop: threading.Event) -> None:
-    """SIGKILLs the Ray worker process running the task of run_dir once it is under way (task.json written,
-    results.json not yet)."""
+    """SIGKILLs the Ray worker process running the task of run_dir once it is under way: task.json written, the
+    firmware process started (the worker's child), results.json not yet. At once then: the task's whole run takes
+    a few tenths of a second here (an earlier fixed 0.3 s wait let it end first on a fast machine)."""
     task, results = run_dir / "task.json", run_dir / "results.json"
     while not stop.is_set():
         if task.exists() and not results.exists():
             try:
                 pid = json.loads(task.read_text())["pid"]
             except (ValueError, KeyError, OSError):
-                time.sleep(0.02)
+                time.sleep(0.005)
                 continue
-            time.sleep(0.3)  # into the run: the firmware started, trials under way
+            while not _has_child(pid) and not results.exists() and not stop.is_set():
+                time.sleep(0.002)
             if results.exists():
                 return
             os.kill(pid, signal.SIGKILL)
             killed["pid"] = pid
             return
-        time.sleep(0.02)
+        time.sleep(0.005)
 
 
 @pytest.mark.native
