@@ -115,6 +115,20 @@ class PlanSpy(Callback):
         self.eps.append(trainer.plan.epsilon)
 
 
+class Gate(Callback):
+    """Holds the run at its start, after the monitor's server is up (put it after the monitor), until ``open`` is
+    set, keeping the firmware's failsafe clock fed: a test's first command then reaches a run that has not ended
+    yet (the short schedule takes tens of milliseconds on a fast machine; CI once saw it end first)."""
+
+    def __init__(self) -> None:
+        self.open = threading.Event()
+
+    def on_start(self, trainer: Any) -> None:
+        deadline = time.monotonic() + 60.0
+        while not self.open.wait(0.1) and time.monotonic() < deadline:
+            trainer.fw.get_param("failsafe_ticks")
+
+
 def train(tmp: Path, name: str, callbacks: list[Any], overrides: list[str] = SHORT, **kw: Any) -> tuple[dict, Path]:
     return run_training(EXP, "native", out=tmp / name, progress=False, quiet=True, pin="none", overrides=overrides,
                         callbacks=callbacks, **kw)
@@ -344,7 +358,8 @@ def test_signing_refuses_unsigned_writes_and_commands(tmp_path: Path, native_fw:
     mon = MavlinkMonitor([f"udpout:127.0.0.1:{port}"], key=key)
     sysid = mon.sysid
     spy = PlanSpy()
-    t, box = in_thread(lambda: train(tmp_path, "signed", [mon, spy]))
+    gate = Gate()
+    t, box = in_thread(lambda: train(tmp_path, "signed", [mon, gate, spy]))
     try:
         hb = gcs.wait("HEARTBEAT", lambda m: m.get_srcSystem() == sysid)
         assert hb._signed  # what the monitor sends is signed with the key
@@ -353,6 +368,7 @@ def test_signing_refuses_unsigned_writes_and_commands(tmp_path: Path, native_fw:
         command(gcs.mav, sysid, M.MAV_CMD_DO_PAUSE_CONTINUE, 0)
         assert gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_DO_PAUSE_CONTINUE).result == \
             M.MAV_RESULT_ACCEPTED
+        gate.open.set()
         gcs.wait("HEARTBEAT", lambda m: m.custom_mode == 1)
         mark = gcs.mark()
         command(plain, sysid, M.MAV_CMD_DO_PAUSE_CONTINUE, 1)  # unsigned resume: refused
@@ -427,7 +443,8 @@ def test_mavproxy_lists_parameters_and_changes_epsilon_for_the_next_trial(tmp_pa
     gcs = Gcs(port)  # the test's own eyes, beside MAVProxy, on a second connection of the same monitor
     mon = MavlinkMonitor([f"udpout:127.0.0.1:{mp_port}", f"udpout:127.0.0.1:{port}"])
     spy = PlanSpy()
-    t, box = in_thread(lambda: train(tmp_path, "mp", [mon, spy]))
+    gate = Gate()
+    t, box = in_thread(lambda: train(tmp_path, "mp", [mon, gate, spy]))
     env = dict(os.environ, HOME=str(tmp_path))
     mp = subprocess.Popen([sys.executable, exe, f"--master=udpin:127.0.0.1:{mp_port}", "--no-state"],
                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -448,6 +465,8 @@ def test_mavproxy_lists_parameters_and_changes_epsilon_for_the_next_trial(tmp_pa
     try:
         gcs.wait("HEARTBEAT")  # (the GCS socket answers where the first datagram came from)
         command(gcs.mav, mon.sysid, M.MAV_CMD_DO_PAUSE_CONTINUE, 0)  # hold the run while MAVProxy starts
+        gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_DO_PAUSE_CONTINUE)
+        gate.open.set()
         gcs.wait("HEARTBEAT", lambda m: m.custom_mode == 1)
         until(f"Received {len(mon.params)} parameters")
         paused_after = len(spy.eps)
